@@ -1,0 +1,1 @@
+"""Pretrained audio-visual backbones behind one interface (see base.Backbone)."""

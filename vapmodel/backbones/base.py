@@ -1,0 +1,43 @@
+"""The interface every per-speaker audio-visual backbone implements.
+
+A backbone turns one speaker's audio and face crops into embeddings at the model frame
+rate. MM-VAP runs the same (shared) backbone once per speaker. Inputs follow the shard
+format: 16 kHz float audio in [-1, 1] with exactly ``samples_per_frame`` samples per
+video frame, and 112×112 grayscale faces in 0–255 at 25 fps.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+SAMPLE_RATE = 16_000
+VIDEO_FPS = 25
+SAMPLES_PER_FRAME = SAMPLE_RATE // VIDEO_FPS  # 640
+
+
+class Backbone(nn.Module):
+    """Per-speaker encoder: ``(audio (B, 640·T), faces (B, T, 112, 112)) -> (B, T, dim)``.
+
+    Subclasses implement :meth:`features` (the frozen, deterministic input transform:
+    MFCC, log-mel, mouth crops; safe to cache) and :meth:`encode` (the learnable part).
+    ``causal`` means no output at frame t depends on inputs after frame t.
+    """
+
+    dim: int = 256
+    frame_hz: int = VIDEO_FPS
+    causal: bool = True
+    # Module-name patterns LoRA should target, and the default rank/alpha for this backbone.
+    lora_targets: tuple[str, ...] = ()
+    lora_r: int = 16
+    lora_alpha: int = 16
+
+    def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
+        """Input features for :meth:`encode` from raw audio and faces (no learnable weights)."""
+        raise NotImplementedError
+
+    def encode(self, **features: Tensor) -> Tensor:
+        """Embeddings (B, T, dim) from the output of :meth:`features`."""
+        raise NotImplementedError
+
+    def forward(self, audio: Tensor, faces: Tensor) -> Tensor:
+        return self.encode(**self.features(audio, faces))
