@@ -40,6 +40,13 @@ class Session:
     site: str | None = None  # recording site (never used as the language)
     release_split: str | None = None  # e.g. layout B's "train" / "val" / "test-base"
     problems: list[str] = field(default_factory=list)  # why it cannot be built, if anything
+    notes: list[str] = field(default_factory=list)  # remarks that do not block a build
+
+    @property
+    def number(self) -> int | None:
+        """The corpus session number (NoXi 1-84, NoXi+J 85-150), None when it has none."""
+        tail = self.id.rsplit("/", 1)[-1]
+        return int(tail) if tail.isdigit() else None
 
     @property
     def slug(self) -> str:

@@ -1,0 +1,206 @@
+"""The window pipeline: window cutting against the chunk layout, swap, shuffling, loader shares."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vapdata.index import IndexEntry, write_index
+from vapdata.shards import FORMAT_VERSION, Chunk, ChunkLayout, SessionShardWriter, encode_sample, sample_key
+from vapmodel.data import (
+    WindowSpec,
+    WindowStream,
+    collate_windows,
+    count_windows,
+    cut_windows,
+    make_loader,
+    shuffle_buffer,
+    slot_quota,
+    swap_window,
+    window_starts,
+)
+
+SPF = 640  # audio samples per frame
+SMALL_LAYOUT = ChunkLayout(chunk_s=8.0, window_s=4.0, stride_s=0.5)
+SMALL_SPEC = WindowSpec(frame_hz=25, context_frames=50, future_frames=50, stride_s=0.5, layout=SMALL_LAYOUT)
+
+
+def session_arrays(n_frames: int, seed: int) -> dict[str, np.ndarray]:
+    """Random session streams whose values encode the frame index (to check window cutting)."""
+    rng = np.random.default_rng(seed)
+    frame_ids = np.arange(n_frames)
+    audio = np.repeat(frame_ids, SPF)[None].repeat(2, 0).astype(np.float32)
+    audio[1] *= -1  # speaker B is negative
+    faces = np.zeros((2, n_frames, 112, 112), np.uint8)
+    faces[0, :, 0, 0] = frame_ids % 256
+    faces[1, :, 0, 0] = 255 - frame_ids % 256
+    va = (rng.random((n_frames, 2)) < 0.4).astype(np.uint8)
+    mask = np.zeros((n_frames, 2), bool)
+    mask[:, 0] = True
+    return {"audio": audio, "faces": faces, "va": va, "mask": mask}
+
+
+def chunk_of(arrays: dict[str, np.ndarray], span, session: str = "synth/s0", language: str = "en") -> Chunk:
+    lo, hi = span.start_frame, span.end_frame
+    meta = {
+        "format_version": FORMAT_VERSION, "session": session, "corpus": session.split("/")[0],
+        "language": language, "chunk_index": span.index, "start_frame": lo, "start_s": span.start_s,
+        "end_s": span.end_s, "n_frames": hi - lo, "frame_hz": 25, "sample_rate": 16000,
+    }
+    return Chunk(
+        key=sample_key(session.replace("/", "-"), span.index),
+        audio=arrays["audio"][:, lo * SPF : hi * SPF], faces=arrays["faces"][:, lo:hi],
+        mask=arrays["mask"][lo:hi], va=arrays["va"][lo:hi], va_segments={"a": [], "b": []}, meta=meta,
+    )
+
+
+def write_test_shards(
+    shards_dir: Path, sessions: dict[str, tuple[int, str]], layout: ChunkLayout = SMALL_LAYOUT, seed: int = 0
+) -> list[IndexEntry]:
+    """Shards + index of random sessions {id: (n_frames, language)}, one shard per session.
+
+    Audio is noise here (the FLAC codec needs values in [-1, 1]); VA is random.
+    """
+    entries = []
+    for offset, (session, (n_frames, language)) in enumerate(sorted(sessions.items())):
+        arrays = session_arrays(n_frames, seed + offset)
+        arrays["audio"] = np.random.default_rng(seed + offset).uniform(-0.5, 0.5, arrays["audio"].shape).astype(np.float32)
+        slug = session.replace("/", "-")
+        writer = SessionShardWriter(shards_dir, slug)
+        spans = layout.chunks(n_frames)
+        for span in spans:
+            writer.write(encode_sample(chunk_of(arrays, span, session, language)))
+        shards = writer.commit()
+        segments = {
+            key: [[s / 25, e / 25] for s, e in runs(arrays["va"][:, c])] for c, key in enumerate("ab")
+        }
+        entries.append(IndexEntry(
+            id=session, corpus=session.split("/")[0], language=language, duration_s=n_frames / 25,
+            n_frames=n_frames, va_source="test", va_segments=segments,
+            shards=[{"name": s.name, "sha256": s.sha256, "bytes": s.bytes, "samples": s.samples} for s in shards],
+            n_samples=len(spans),
+        ))
+    write_index(shards_dir, entries)
+    (shards_dir / "build_config.json").write_text(
+        '{"layout": {"chunk_s": %s, "window_s": %s, "stride_s": %s, "frame_hz": 25}}'
+        % (layout.chunk_s, layout.window_s, layout.stride_s)
+    )
+    return entries
+
+
+def runs(x: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) frame runs of ones."""
+    edges = np.diff(np.concatenate([[0], x.astype(int), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def test_windows_cover_every_layout_window_exactly_once() -> None:
+    layout = ChunkLayout()  # 60 s chunks, 12 s windows, 0.5 s stride
+    spec = WindowSpec(25, 250, 50, 0.5, layout)
+    n_frames = 25 * 200 + 7
+    starts = []
+    for span in layout.chunks(n_frames):
+        starts += [span.start_frame + s for s in window_starts(span.index, span.start_frame, span.n_frames, spec)]
+    assert starts == [layout.window_start_frame(j) for j in range(layout.n_windows(n_frames))]
+    assert count_windows(n_frames, spec) == layout.n_windows(n_frames)
+
+
+def test_shorter_windows_than_the_build_are_cut_once_each() -> None:
+    spec = WindowSpec(25, 50, 50, 1.0, ChunkLayout())  # 4 s windows every second
+    n_frames = 25 * 130
+    starts = [
+        span.start_frame + s
+        for span in ChunkLayout().chunks(n_frames)
+        for s in window_starts(span.index, span.start_frame, span.n_frames, spec)
+    ]
+    assert starts == list(range(0, n_frames - 100 + 1, 25))
+
+
+def test_window_contents_match_the_session_streams() -> None:
+    n_frames = 25 * 20
+    arrays = session_arrays(n_frames, 0)
+    windows = [w for span in SMALL_LAYOUT.chunks(n_frames) for w in cut_windows(chunk_of(arrays, span), SMALL_SPEC)]
+    assert len(windows) == SMALL_LAYOUT.n_windows(n_frames)
+    for j, window in enumerate(windows):
+        start = SMALL_LAYOUT.window_start_frame(j)
+        assert window["start_s"] == pytest.approx(start / 25)
+        assert window["audio"].shape == (2, 50 * SPF) and window["faces"].shape == (2, 50, 112, 112)
+        assert window["audio"][0, 0] == start and window["audio"][1, -1] == -(start + 49)
+        np.testing.assert_array_equal(window["va"], arrays["va"][start : start + 100])
+        np.testing.assert_array_equal(window["faces"][:, :, 0, 0], arrays["faces"][:, start : start + 50, 0, 0])
+
+
+def test_speaker_swap_moves_audio_faces_masks_and_va_together() -> None:
+    arrays = session_arrays(25 * 8, 1)
+    window = next(cut_windows(chunk_of(arrays, SMALL_LAYOUT.chunks(200)[0]), SMALL_SPEC))
+    swapped = swap_window(window)
+    np.testing.assert_array_equal(swapped["audio"][0], window["audio"][1])
+    np.testing.assert_array_equal(swapped["faces"][1], window["faces"][0])
+    np.testing.assert_array_equal(swapped["face_mask"][:, 0], window["face_mask"][:, 1])
+    np.testing.assert_array_equal(swapped["va"], window["va"][:, ::-1])
+    batch = collate_windows([swapped, window])
+    assert torch.equal(batch["va"][0], batch["va"][1].flip(-1))
+
+
+def test_shuffle_buffer_is_a_seeded_permutation() -> None:
+    items = list(range(100))
+    a = list(shuffle_buffer(items, 10, random.Random(3)))
+    assert sorted(a) == items and a != items
+    assert a == list(shuffle_buffer(items, 10, random.Random(3)))
+    assert a != list(shuffle_buffer(items, 10, random.Random(4)))
+
+
+def test_slot_quotas_give_every_rank_the_same_batches() -> None:
+    world, workers = 2, 3
+    per_rank = [0] * world
+    for slot in range(world * workers):
+        per_rank[slot // workers] += slot_quota(7, slot, world * workers, world)
+    assert per_rank == [7, 7]
+
+
+def test_stream_reads_every_window_once_and_training_is_seeded(tmp_path: Path) -> None:
+    write_test_shards(tmp_path, {"synth/s0": (25 * 14, "en"), "synth/s1": (25 * 11, "fr")})
+    urls = sorted(str(p) for p in tmp_path.glob("*.tar"))
+    expected = count_windows(25 * 14, SMALL_SPEC) + count_windows(25 * 11, SMALL_SPEC)
+    eval_stream = WindowStream(urls, SMALL_SPEC, batch_size=4)
+    batches = list(eval_stream)
+    assert sum(len(b["session"]) for b in batches) == expected
+    starts = [(s, float(t)) for b in batches for s, t in zip(b["session"], b["start_s"])]
+    assert len(set(starts)) == expected
+    assert {lang for b in batches for lang in b["language"]} == {"en", "fr"}
+
+    def train_order(seed: int, epoch: int) -> list[tuple[str, float]]:
+        stream = WindowStream(urls, SMALL_SPEC, 2, batches_per_rank=5, seed=seed, swap_prob=0.5, shuffle_size=8)
+        stream.set_epoch(epoch)
+        out = list(stream)
+        assert len(out) == 5 and all(len(b["session"]) == 2 for b in out)
+        return [(s, float(t)) for b in out for s, t in zip(b["session"], b["start_s"])]
+
+    assert train_order(0, 0) == train_order(0, 0)
+    assert train_order(0, 0) != train_order(0, 1)
+
+
+def test_loader_workers_split_shards_and_keep_quota(tmp_path: Path) -> None:
+    write_test_shards(tmp_path, {"synth/a": (25 * 9, "en"), "synth/b": (25 * 9, "en")})
+    urls = sorted(str(p) for p in tmp_path.glob("*.tar"))
+    stream = WindowStream(urls, SMALL_SPEC, 2, batches_per_rank=3, seed=1, shuffle_size=4)
+    assert len(list(make_loader(stream, num_workers=2))) == 3
+    eval_loader = make_loader(WindowStream(urls, SMALL_SPEC, 3), num_workers=2)
+    n = sum(len(b["session"]) for b in eval_loader)
+    assert n == 2 * count_windows(25 * 9, SMALL_SPEC)
+
+
+def test_features_are_computed_in_the_stream(tmp_path: Path) -> None:
+    write_test_shards(tmp_path, {"synth/a": (25 * 8, "en")})
+    urls = [str(p) for p in tmp_path.glob("*.tar")]
+
+    def energy(audio: torch.Tensor, faces: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"energy": audio.pow(2).mean(-1), "brightness": faces.float().mean((-1, -2))}
+
+    batch = next(iter(WindowStream(urls, SMALL_SPEC, 2, features_fn=energy)))
+    assert "audio" not in batch and batch["features"]["energy"].shape == (2, 2)
+    assert batch["features"]["brightness"].shape == (2, 2, 50)

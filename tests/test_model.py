@@ -1,0 +1,166 @@
+"""MM-VAP model: shapes, causality, context limit, losses, fine-tuning modes, ablations."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from vapmodel.backbones.base import SAMPLES_PER_FRAME, Backbone
+from vapmodel.config import LossConfig, ModelConfig
+from vapmodel.model import MMVAP, attention_bias, compute_losses, configure_finetuning
+from vapmodel.objective import va_to_labels, vap_loss
+
+T = 20  # frames at 25 Hz
+
+
+class FrameConvBackbone(Backbone):
+    """Test-only backbone: causal convs on per-frame audio energy and on downsampled faces."""
+
+    dim = 16
+    causal = True
+
+    def __init__(self, causal: bool = True) -> None:
+        super().__init__()
+        self.causal = causal
+        self.audio_conv = nn.Conv1d(4, 8, kernel_size=3)
+        self.face_conv = nn.Conv1d(16, 8, kernel_size=3)
+
+    def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
+        frames = audio.unflatten(-1, (-1, SAMPLES_PER_FRAME))  # (B, T, 640)
+        audio_feat = frames.unflatten(-1, (4, -1)).pow(2).mean(-1)  # (B, T, 4)
+        small = F.adaptive_avg_pool2d(faces.float() / 255.0, 4).flatten(2)  # (B, T, 16)
+        return {"audio": audio_feat, "video": small}
+
+    def encode(self, audio: Tensor, video: Tensor) -> Tensor:
+        pad = (2, 0) if self.causal else (1, 1)
+        a = self.audio_conv(F.pad(audio.transpose(1, 2), pad))
+        v = self.face_conv(F.pad(video.transpose(1, 2), pad))
+        return torch.cat([a, v], dim=1).transpose(1, 2)
+
+
+def make_model(**overrides) -> MMVAP:
+    torch.manual_seed(0)
+    overrides.setdefault("finetune", "full")  # LoRA is tested with the real backbones
+    settings = {"dim": 32, "layers": 2, "heads": 4, "dropout": 0.0, "context_limit_s": 0.4}
+    config = ModelConfig(**(settings | overrides))
+    backbone = FrameConvBackbone(causal=config.causal)
+    return configure_finetuning(MMVAP(backbone, config, frame_hz=25)).eval()
+
+
+def random_inputs(batch: int = 2, frames: int = T) -> tuple[Tensor, Tensor]:
+    gen = torch.Generator().manual_seed(1)
+    audio = torch.rand(batch, 2, frames * SAMPLES_PER_FRAME, generator=gen) * 2 - 1
+    faces = torch.randint(0, 256, (batch, 2, frames, 112, 112), generator=gen, dtype=torch.uint8)
+    return audio, faces
+
+
+def test_output_shapes() -> None:
+    model = make_model()
+    out = model.predict(*random_inputs())
+    assert out.vap_logits.shape == (2, T, 256)
+    assert out.va_logits.shape == (2, T, 2)
+
+
+@pytest.mark.parametrize("t", [0, 7, T - 2])
+def test_causal_outputs_ignore_future_inputs(t: int) -> None:
+    model = make_model()
+    audio, faces = random_inputs()
+    before = model.predict(audio, faces)
+    audio2, faces2 = audio.clone(), faces.clone()
+    audio2[..., (t + 1) * SAMPLES_PER_FRAME :] = torch.rand_like(audio2[..., (t + 1) * SAMPLES_PER_FRAME :])
+    faces2[:, :, t + 1 :] = 255 - faces2[:, :, t + 1 :]
+    after = model.predict(audio2, faces2)
+    torch.testing.assert_close(after.vap_logits[:, : t + 1], before.vap_logits[:, : t + 1])
+    torch.testing.assert_close(after.va_logits[:, : t + 1], before.va_logits[:, : t + 1])
+    assert not torch.allclose(after.vap_logits[:, t + 1 :], before.vap_logits[:, t + 1 :])
+
+
+def test_non_causal_setting_sees_the_future() -> None:
+    model = make_model(causal=False)
+    audio, faces = random_inputs()
+    before = model.predict(audio, faces)
+    faces2 = faces.clone()
+    faces2[:, :, 10:] = 0
+    after = model.predict(audio, faces2)
+    assert not torch.allclose(after.vap_logits[:, 9], before.vap_logits[:, 9])
+
+
+def test_causal_model_refuses_a_non_causal_backbone() -> None:
+    with pytest.raises(ValueError, match="not causal"):
+        MMVAP(FrameConvBackbone(causal=False), ModelConfig(causal=True))
+
+
+def test_attention_bias_limits_context_in_frames() -> None:
+    slopes = torch.tensor([0.5])
+    bias = attention_bias(6, slopes, context_frames=3, causal=True)[0]
+    allowed = torch.isfinite(bias)
+    expected = torch.tensor([[0 <= i - j < 3 for j in range(6)] for i in range(6)])
+    assert torch.equal(allowed, expected)
+    assert bias[4, 2] == pytest.approx(-1.0)  # ALiBi: -slope * distance
+    both_ways = torch.isfinite(attention_bias(6, slopes, 3, causal=False)[0])
+    assert both_ways[1, 3] and not both_ways[0, 3]
+
+
+def test_context_limit_bounds_what_attention_sees() -> None:
+    model = make_model(context_limit_s=0.2)  # 5 frames, 2 layers, conv receptive field 3
+    audio, faces = random_inputs()
+    before = model.predict(audio, faces)
+    faces2 = faces.clone()
+    # frame 19 reaches back 2 layers · 2 attentions · 4 frames + 2 conv frames = frame 1
+    faces2[:, :, :1] = 0
+    after = model.predict(audio, faces2)
+    torch.testing.assert_close(after.vap_logits[:, -1], before.vap_logits[:, -1])
+
+
+def test_swapping_speakers_swaps_va_logits() -> None:
+    model = make_model()
+    audio, faces = random_inputs()
+    out = model.predict(audio, faces)
+    swapped = model.predict(audio.flip(1), faces.flip(1))
+    torch.testing.assert_close(swapped.va_logits, out.va_logits.flip(-1))
+
+
+def test_modality_ablations_blank_one_stream() -> None:
+    audio, faces = random_inputs()
+    audio_only = make_model(modality="audio")
+    out = audio_only.predict(audio, faces)
+    torch.testing.assert_close(audio_only.predict(audio, 255 - faces).vap_logits, out.vap_logits)
+    assert not torch.allclose(audio_only.predict(audio * 0.5, faces).vap_logits, out.vap_logits)
+    video_only = make_model(modality="video")
+    out = video_only.predict(audio, faces)
+    torch.testing.assert_close(video_only.predict(-audio * 0.3, faces).vap_logits, out.vap_logits)
+    assert not torch.allclose(video_only.predict(audio, 255 - faces).vap_logits, out.vap_logits)
+
+
+def test_loss_is_va_plus_vap_plus_mu_sem_and_masks_unlabelled_frames() -> None:
+    model = make_model()
+    out = model.predict(*random_inputs())
+    codec = model.codec
+    va = (torch.rand(2, T + codec.horizon_frames - 5, 2, generator=torch.Generator().manual_seed(3)) > 0.5).float()
+    losses = compute_losses(out, va, codec, LossConfig(mu=0.2))
+    expected = losses["va"] + losses["vap"] + 0.2 * losses["sem"]
+    torch.testing.assert_close(losses["loss"], expected)
+    # only the first T - 5 frames have a full label window: the rest do not count
+    labels = va_to_labels(va, 25)
+    assert labels.shape[1] == T - 5
+    torch.testing.assert_close(losses["vap"], vap_loss(out.vap_logits[:, : T - 5], labels))
+    no_sem = compute_losses(out, va, codec, LossConfig(semantic=False))
+    assert "sem" not in no_sem
+    torch.testing.assert_close(no_sem["loss"], no_sem["va"] + no_sem["vap"])
+
+
+def test_heads_stay_trainable_and_get_gradients_in_frozen_mode() -> None:
+    model = make_model(finetune="frozen").train()
+    assert not any(p.requires_grad for p in model.backbone.parameters())
+    va = torch.randint(0, 2, (2, T + model.codec.horizon_frames, 2)).float()
+    compute_losses(model.predict(*random_inputs()), va, model.codec, LossConfig())["loss"].backward()
+    for name, param in model.named_parameters():
+        if not name.startswith("backbone."):
+            assert param.grad is not None and param.grad.abs().sum() > 0, name
+
+
+def test_full_finetuning_trains_the_backbone() -> None:
+    model = make_model(finetune="full")
+    assert all(p.requires_grad for p in model.backbone.parameters())

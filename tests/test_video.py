@@ -1,0 +1,153 @@
+"""Streaming decoding onto the 25 fps timeline (vapdata.media.video)."""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+
+from vapdata.media.video import VideoError, iter_timeline_frames, probe_video
+
+MS = Fraction(1, 1000)
+
+
+def write_level_video(path: Path, times_ms: list[int], size: tuple[int, int] = (48, 32)) -> Path:
+    """Write a lossless gray MKV whose frame k is filled with level k at time times_ms[k]."""
+    width, height = size
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("ffv1", rate=30)
+        stream.width, stream.height, stream.pix_fmt = width, height, "gray"
+        stream.time_base = MS
+        for level, pts in enumerate(times_ms):
+            frame = av.VideoFrame.from_ndarray(
+                np.full((height, width), level, np.uint8), format="gray"
+            )
+            frame.pts, frame.time_base = pts, MS
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+    return path
+
+
+def expected_sources(times_ms: list[int], n_out: int, fps: int = 25) -> list[int]:
+    """Per output i: the latest source frame whose time is before the slot's end (i + 1/2)/fps.
+
+    Outputs before the first frame show what the first occupied output shows.
+    """
+    shown = [
+        max(
+            (k for k, t in enumerate(times_ms) if t * MS < Fraction(2 * i + 1, 2 * fps)),
+            default=None,
+        )
+        for i in range(n_out)
+    ]
+    first = next(k for k in shown if k is not None)
+    return [first if k is None else k for k in shown]
+
+
+def levels(stream) -> list[int]:
+    """Frame levels (source frame numbers) in output order, checking indices are 0, 1, ..."""
+    out = []
+    for expected_index, (index, frame) in enumerate(stream):
+        assert index == expected_index
+        assert frame.dtype == np.uint8 and frame.ndim == 2
+        out.append(int(frame[0, 0]))
+    return out
+
+
+def test_probe_reads_the_file(tmp_path):
+    times = [round(k * 1000 / 30) for k in range(45)]
+    info = probe_video(write_level_video(tmp_path / "v.mkv", times))
+    assert info.codec == "ffv1"
+    assert (info.width, info.height) == (48, 32)
+    assert info.fps == pytest.approx(30, rel=0.02)
+    assert info.duration_s == pytest.approx(1.5, abs=0.05)
+    assert abs(info.n_frames - 45) <= 1
+
+
+def test_30fps_maps_by_timestamp(tmp_path):
+    times = [round(k * 1000 / 30) for k in range(90)]  # 3 s at 30 fps
+    stream = iter_timeline_frames(write_level_video(tmp_path / "v30.mkv", times))
+    got = levels(stream)
+    assert len(got) == 75
+    assert got == expected_sources(times, 75)
+    stats = stream.stats
+    assert (stats.decoded, stats.emitted, stats.dropped, stats.repeated) == (90, 75, 15, 0)
+
+
+def test_variable_rate_repeats_gaps_and_drops_surplus(tmp_path):
+    # a late start, a burst (several frames in one slot) and a long gap
+    times = [100, 120, 130, 150, 160, 400, 440, 480]
+    stream = iter_timeline_frames(write_level_video(tmp_path / "vfr.mkv", times), start_s=0)
+    got = levels(stream)
+    assert len(got) == 13  # last frame at 0.48 s -> slot 12
+    assert got == expected_sources(times, 13)
+    assert got[:4] == [2, 2, 2, 2]  # frames 0-2 share slot 3; before it: what slot 3 shows
+    stats = stream.stats
+    assert stats.emitted == stats.decoded - stats.dropped + stats.repeated
+    assert stats.dropped == len(times) - len(set(got))
+    assert stats.repeated == 13 - len(set(got))
+
+
+def test_timeline_starts_at_the_file_start_unless_told(tmp_path):
+    path = write_level_video(tmp_path / "late.mkv", [200, 240, 280])
+    assert probe_video(path).start_s == pytest.approx(0.2)
+    assert levels(iter_timeline_frames(path)) == [0, 1, 2]
+    assert levels(iter_timeline_frames(path, start_s=0.0)) == [0] * 6 + [1, 2]
+    assert levels(iter_timeline_frames(path, start_s=0.24)) == [1, 2]
+
+
+def test_n_frames_pads_and_stops(tmp_path):
+    times = [round(k * 1000 / 30) for k in range(60)]
+    path = write_level_video(tmp_path / "v.mkv", times)
+    padded = iter_timeline_frames(path, n_frames=60)
+    got = levels(padded)
+    assert len(got) == 60 and got[50:] == [59] * 10
+    assert padded.stats.repeated == 60 - len(set(got))
+    short = iter_timeline_frames(path, n_frames=10)
+    got = levels(short)
+    assert got == expected_sources(times, 10)
+    assert short.stats.decoded < 20  # stopped decoding early
+
+
+def test_decoding_is_lazy(tmp_path):
+    times = [k * 40 for k in range(100)]
+    stream = iter_timeline_frames(write_level_video(tmp_path / "v.mkv", times))
+    iterator = iter(stream)
+    index, frame = next(iterator)
+    assert index == 0 and int(frame[0, 0]) == 0
+    assert stream.stats.decoded < 20
+    assert not frame.flags.writeable
+    with pytest.raises(RuntimeError, match="only once"):
+        iter(stream)
+
+
+def test_rgb_output(tmp_path):
+    path = write_level_video(tmp_path / "v.mkv", [0, 40])
+    frames = [frame for _, frame in iter_timeline_frames(path, gray=False)]
+    assert frames[0].shape == (32, 48, 3)
+
+
+def test_unreadable_files_raise_video_error(tmp_path):
+    with pytest.raises(VideoError, match="missing.mp4"):
+        probe_video(tmp_path / "missing.mp4")
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"not a video" * 100)
+    with pytest.raises(VideoError, match="junk.mp4"):
+        list(iter_timeline_frames(junk))
+
+
+def test_grid_clip_decodes_on_the_timeline(grid_dir):
+    path = sorted(grid_dir.glob("*.mpg"))[0]
+    info = probe_video(path)
+    assert (info.width, info.height, round(info.fps)) == (360, 288, 25)
+    stream = iter_timeline_frames(path)
+    count = 0
+    for index, frame in stream:
+        assert frame.shape == (288, 360)
+        count = index + 1
+    assert count == stream.stats.decoded == stream.stats.emitted
+    assert abs(count - info.n_frames) <= 1
+    assert stream.stats.dropped == stream.stats.repeated == 0

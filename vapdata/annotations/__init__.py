@@ -1,0 +1,6 @@
+"""Readers and writers for the annotation formats found in dyadic corpora.
+
+- :mod:`vapdata.annotations.nova`: NOVA ``.annotation`` + ``.annotation~`` (ASCII/BINARY).
+- :mod:`vapdata.annotations.csv`: NOVA CSV exports and MultiMediate ``*.annotation.csv``.
+- :mod:`vapdata.annotations.vadtxt`: layout C ``vad_<role>.txt`` segment lists.
+"""

@@ -1,0 +1,56 @@
+"""Small file helpers shared by the annotation readers/writers and the session index.
+
+Writes go to a temporary name in the same folder and are then renamed, so a killed
+process never leaves a half-written file that looks complete. Text from Windows tools
+(NOVA writes "ANSI") is read as UTF-8 first and as Windows-1252 when that fails.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterable
+from pathlib import Path
+
+TEXT_FALLBACK_ENCODING = "cp1252"
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
+    atomic_write_many([(path, data)])
+
+
+def atomic_write_many(files: Iterable[tuple[str | os.PathLike, bytes]]) -> None:
+    """Write several files so that each appears only once all of them are written.
+
+    Every file is first written under a temporary name; the renames happen at the end,
+    so an error while writing any of them leaves none of the final names touched.
+    """
+    staged: list[tuple[str, Path]] = []
+    try:
+        for path, data in files:
+            target = Path(path)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            staged.append((tmp, target))
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(data)
+        for tmp, target in staged:
+            os.replace(tmp, target)
+    finally:
+        for tmp, _ in staged:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+
+def decode_text(data: bytes) -> tuple[str, str]:
+    """Decode bytes as UTF-8 (BOM allowed), else Windows-1252; return (text, encoding)."""
+    try:
+        return data.decode("utf-8-sig"), "utf-8"
+    except UnicodeDecodeError:
+        return data.decode(TEXT_FALLBACK_ENCODING, errors="replace"), TEXT_FALLBACK_ENCODING
+
+
+def read_text(path: str | os.PathLike) -> str:
+    """Read a text file written by a Windows or Unix tool (UTF-8, else cp1252)."""
+    return decode_text(Path(path).read_bytes())[0]

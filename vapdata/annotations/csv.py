@@ -1,0 +1,133 @@
+"""NOVA CSV exports and MultiMediate ``*.annotation.csv`` files.
+
+NOVA exports label names, not ids, ``;``-separated, times in seconds:
+discrete/free ``start;stop;label;conf``, continuous ``start;score;conf``. The
+MultiMediate transcripts (``<role>.audio.transcript.annotation.csv``) are the same
+shape as a free export (``start;end;text;conf``, no header), and so is its
+``language.annotation.csv``. A header line, if present, is skipped.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from vapdata.annotations._files import atomic_write_bytes, read_text
+from vapdata.annotations.nova import (
+    Annotation,
+    Label,
+    SchemeType,
+    Score,
+    format_number,
+    parse_number,
+)
+
+TRANSCRIPT_SCHEME = "transcript"
+
+
+def read_nova_csv(
+    path: str | os.PathLike,
+    type: SchemeType | str | None = None,
+    scheme: str | None = None,
+) -> Annotation:
+    """Read a NOVA CSV export; ``type`` defaults to CONTINUOUS for 3 columns, else FREE.
+
+    For DISCRETE, ids are given to the label names in order of first appearance.
+    Continuous ``sr`` is taken from the spacing of the start times.
+    """
+    path = Path(path)
+    table = _rows(path)
+    kind = SchemeType(type) if type else _guess_type(table)
+    name = scheme or path.name.split(".")[0]
+    if kind is SchemeType.CONTINUOUS:
+        return _continuous(table, name, path)
+    items: dict[str, int] = {}
+    rows = []
+    for number, fields in table:
+        try:
+            start, end = parse_number(fields[0]), parse_number(fields[1])
+            label = (
+                ";".join(fields[2:-1])
+                if len(fields) >= 4
+                else (fields[2] if len(fields) > 2 else "")
+            )
+            conf = parse_number(fields[-1]) if len(fields) >= 4 else 1.0
+        except (ValueError, IndexError):
+            raise ValueError(f"{path}:{number}: cannot read row {';'.join(fields)!r}") from None
+        if kind is SchemeType.DISCRETE:
+            label = items.setdefault(label, len(items))
+        rows.append(Label(start, end, label, conf))
+    id_to_name = {i: n for n, i in items.items()}
+    return Annotation(name, kind, rows=rows, items=id_to_name)
+
+
+def _rows(path: Path) -> list[tuple[int, list[str]]]:
+    lines = [(n, line.split(";")) for n, line in enumerate(read_text(path).splitlines(), 1)]
+    lines = [(n, f) for n, f in lines if any(x.strip() for x in f)]
+    if lines and not _is_number(lines[0][1][0]):
+        lines = lines[1:]  # header
+    return lines
+
+
+def _is_number(text: str) -> bool:
+    try:
+        parse_number(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _guess_type(table: list[tuple[int, list[str]]]) -> SchemeType:
+    if table and len(table[0][1]) == 3 and all(_is_number(x) for x in table[0][1]):
+        return SchemeType.CONTINUOUS
+    return SchemeType.FREE
+
+
+def _continuous(table: list[tuple[int, list[str]]], name: str, path: Path) -> Annotation:
+    starts, rows = [], []
+    for number, fields in table:
+        try:
+            starts.append(parse_number(fields[0]))
+            rows.append(
+                Score(parse_number(fields[1]), parse_number(fields[2]) if len(fields) > 2 else 1.0)
+            )
+        except (ValueError, IndexError):
+            raise ValueError(f"{path}:{number}: cannot read row {';'.join(fields)!r}") from None
+    if len(starts) < 2 or starts[1] <= starts[0]:
+        raise ValueError(f"{path}: cannot tell the sample rate from fewer than 2 rows")
+    sr = round(1.0 / (starts[1] - starts[0]), 6)
+    return Annotation(name, SchemeType.CONTINUOUS, rows=rows, sr=sr)
+
+
+def write_nova_csv(
+    path: str | os.PathLike, annotation: Annotation, encoding: str = "utf-8"
+) -> Path:
+    """Write an annotation as NOVA exports it (label names, no header); atomic."""
+    lines = []
+    for i, row in enumerate(annotation.rows):
+        if annotation.type is SchemeType.CONTINUOUS:
+            start = i / annotation.sr
+            lines.append(
+                f"{format_number(start)};{format_number(row.score)};{format_number(row.conf)}"
+            )
+        else:
+            label = annotation.label_name(row.label)
+            lines.append(
+                f"{format_number(row.start)};{format_number(row.end)};{label};{format_number(row.conf)}"
+            )
+    atomic_write_bytes(path, "".join(line + "\n" for line in lines).encode(encoding))
+    return Path(path)
+
+
+def read_transcript(path: str | os.PathLike) -> Annotation:
+    """A MultiMediate ``<role>.audio.transcript.annotation.csv`` as a FREE annotation."""
+    return read_nova_csv(path, type=SchemeType.FREE, scheme=TRANSCRIPT_SCHEME)
+
+
+def read_label_csv(path: str | os.PathLike) -> str | None:
+    """The first non-empty label of a one-label ``*.annotation.csv`` (e.g. the language)."""
+    for _, fields in _rows(Path(path)):
+        labels = [f.strip() for f in fields if f.strip() and not _is_number(f)]
+        if labels:
+            return labels[0]
+    return None

@@ -1,0 +1,186 @@
+"""The session index (``index.jsonl``) of a shard directory; see docs/shard-format.md.
+
+`vapdata build` writes one :class:`IndexEntry` per built session; `vapdata splits`,
+`verify`, `inspect` and `vapmodel` read it. A ``--part i/n`` build writes a partial
+index (:func:`partial_index_name`) that :func:`merge_indexes` combines into the final
+one. Files are JSON Lines, sorted by session id, written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from vapdata.annotations._files import atomic_write_bytes
+
+FORMAT_VERSION = 1
+INDEX_NAME = "index.jsonl"
+PARTIAL_PREFIX = "index.part-"
+
+
+class SessionIndexError(ValueError):
+    """An index that cannot be read or merged; the message says which file and why."""
+
+
+@dataclass
+class ShardInfo:
+    """One tar shard of a session."""
+
+    name: str
+    sha256: str
+    bytes: int
+    samples: int
+
+
+@dataclass
+class IndexEntry:
+    """One built session, as listed in ``index.jsonl``."""
+
+    id: str
+    corpus: str
+    language: str | None
+    duration_s: float
+    n_frames: int
+    va_source: str
+    va_segments: dict[str, list[list[float]]] = field(default_factory=lambda: {"a": [], "b": []})
+    shards: list[ShardInfo] = field(default_factory=list)
+    n_samples: int = 0
+    face_coverage: list[float] = field(default_factory=list)  # per speaker [a, b]
+    input_fingerprint: str = ""
+    config_fingerprint: str = ""
+    tool_version: str = ""
+    format_version: int = FORMAT_VERSION
+    extra: dict = field(default_factory=dict)  # fields written by newer tools, kept as is
+
+    def __post_init__(self) -> None:
+        self.shards = [s if isinstance(s, ShardInfo) else ShardInfo(**s) for s in self.shards]
+
+    @property
+    def hours(self) -> float:
+        return self.duration_s / 3600.0
+
+    def to_json(self) -> dict:
+        """The JSON object of this entry (``extra`` keys merged at the top level)."""
+        record = asdict(self)
+        extra = record.pop("extra")
+        return {**record, **{k: v for k, v in extra.items() if k not in record}}
+
+    @classmethod
+    def from_json(cls, record: dict) -> IndexEntry:
+        """Entry from a JSON object; refuses a format version this tool does not know."""
+        version = record.get("format_version", FORMAT_VERSION)
+        if version != FORMAT_VERSION:
+            raise SessionIndexError(
+                f"session {record.get('id')!r} has index format_version {version}; this "
+                f"tool reads version {FORMAT_VERSION}: rebuild the shards or upgrade the tool"
+            )
+        known = {f.name for f in fields(cls)} - {"extra"}
+        kwargs = {k: v for k, v in record.items() if k in known}
+        extra = {k: v for k, v in record.items() if k not in known}
+        return cls(**kwargs, extra=extra)
+
+
+def index_path(shards_dir: str | os.PathLike) -> Path:
+    """Where the session index of a shard directory lives."""
+    return Path(shards_dir) / INDEX_NAME
+
+
+def partial_index_name(part: int, n_parts: int) -> str:
+    """File name of the index a ``--part part/n_parts`` build writes (1-based part)."""
+    if not 1 <= part <= n_parts:
+        raise ValueError(f"part {part} is not in 1..{n_parts}")
+    return f"{PARTIAL_PREFIX}{part:03d}-of-{n_parts:03d}.jsonl"
+
+
+def read_index_file(path: str | os.PathLike) -> list[IndexEntry]:
+    """Entries of one JSON Lines index file, in file order."""
+    path = Path(path)
+    entries = []
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as error:
+            raise SessionIndexError(f"{path}:{number}: not JSON ({error.msg})") from None
+        try:
+            entries.append(IndexEntry.from_json(record))
+        except TypeError as error:
+            raise SessionIndexError(f"{path}:{number}: not an index entry ({error})") from None
+    return entries
+
+
+def read_index(shards_dir: str | os.PathLike) -> list[IndexEntry]:
+    """The session index of a shard directory (``<shards_dir>/index.jsonl``)."""
+    path = index_path(shards_dir)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no session index at {path}: run `vapdata build` (or `vapdata index` after a "
+            "--part build) first"
+        )
+    return read_index_file(path)
+
+
+def write_index_file(path: str | os.PathLike, entries: list[IndexEntry]) -> Path:
+    """Write entries as JSON Lines sorted by id; atomic; one entry per id."""
+    _check_unique(entries, str(path))
+    lines = [
+        json.dumps(e.to_json(), sort_keys=True, ensure_ascii=False)
+        for e in sorted(entries, key=lambda e: e.id)
+    ]
+    atomic_write_bytes(path, "".join(line + "\n" for line in lines).encode("utf-8"))
+    return Path(path)
+
+
+def write_index(shards_dir: str | os.PathLike, entries: list[IndexEntry]) -> Path:
+    """Write ``<shards_dir>/index.jsonl``."""
+    return write_index_file(index_path(shards_dir), entries)
+
+
+def partial_indexes(shards_dir: str | os.PathLike) -> list[Path]:
+    """The partial indexes of ``--part`` builds found in a shard directory, sorted."""
+    return sorted(Path(shards_dir).glob(f"{PARTIAL_PREFIX}*.jsonl"))
+
+
+def merge_indexes(
+    shards_dir: str | os.PathLike,
+    parts: list[str | os.PathLike] | None = None,
+    remove_parts: bool = False,
+) -> list[IndexEntry]:
+    """Merge partial indexes (default: all ``index.part-*.jsonl`` there) into ``index.jsonl``.
+
+    Entries already in ``index.jsonl`` are kept unless a part has the same session, in
+    which case the part (the newer build) wins. The same session in two parts with
+    different content is an error: two builds disagree and one must be redone.
+    """
+    part_paths = [Path(p) for p in parts] if parts is not None else partial_indexes(shards_dir)
+    if not part_paths:
+        raise SessionIndexError(f"no partial indexes ({PARTIAL_PREFIX}*.jsonl) in {shards_dir}")
+    existing = index_path(shards_dir)
+    merged = {e.id: e for e in read_index_file(existing)} if existing.is_file() else {}
+    from_parts: dict[str, tuple[IndexEntry, Path]] = {}
+    for path in part_paths:
+        for entry in read_index_file(path):
+            if entry.id in from_parts and from_parts[entry.id][0] != entry:
+                raise SessionIndexError(
+                    f"session {entry.id!r} is in both {from_parts[entry.id][1].name} and "
+                    f"{path.name} with different content: rebuild it with one part"
+                )
+            from_parts[entry.id] = (entry, path)
+    merged.update({sid: entry for sid, (entry, _) in from_parts.items()})
+    entries = sorted(merged.values(), key=lambda e: e.id)
+    write_index(shards_dir, entries)
+    if remove_parts:
+        for path in part_paths:
+            path.unlink()
+    return entries
+
+
+def _check_unique(entries: list[IndexEntry], where: str) -> None:
+    seen: set[str] = set()
+    for entry in entries:
+        if entry.id in seen:
+            raise SessionIndexError(f"session {entry.id!r} appears twice in {where}")
+        seen.add(entry.id)

@@ -1,0 +1,1 @@
+"""Media decoding: audio (:mod:`vapdata.media.audio`) and video (``vapdata.media.video``)."""

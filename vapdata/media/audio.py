@@ -1,0 +1,172 @@
+"""Audio reading: any PCM/float WAV, mono, resampled to the build rate, streamed in blocks.
+
+NoXi audio is 48 kHz 24-bit, NoXi+J 16 kHz; widths and rates are read from the file,
+never assumed. Samples are read with soundfile in blocks and resampled with soxr's
+streaming resampler (a proper anti-aliasing filter), so memory is bounded by the block
+size, not by the file length. Level statistics (peak, RMS, clipping, silence) are
+measured on the source samples while streaming.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import soundfile as sf
+import soxr
+
+DEFAULT_SAMPLE_RATE = 16000
+DEFAULT_BLOCK_S = 10.0
+CLIP_LEVEL = 0.999  # |x| at or above this (float full scale 1.0) counts as clipped
+SILENT_RMS_DBFS = -60.0  # a channel whose RMS is below this is reported silent
+RESAMPLE_QUALITY = "HQ"
+
+
+@dataclass(frozen=True)
+class AudioStats:
+    """What a speaker's audio file is and how loud it is (measured on the source)."""
+
+    source_rate: int
+    channels: int
+    subtype: str
+    duration_s: float
+    peak_dbfs: float
+    rms_dbfs: float
+    clipped_fraction: float
+    silent: bool
+
+    def to_json(self) -> dict:
+        """JSON-safe dict (-inf dBFS of digital silence written as None)."""
+        out = dict(self.__dict__)
+        for key in ("peak_dbfs", "rms_dbfs"):
+            out[key] = None if math.isinf(out[key]) else round(out[key], 2)
+        return out
+
+
+def audio_info(path: str | os.PathLike) -> sf._SoundFileInfo:
+    """Rate, channels, subtype and frame count of an audio file, without reading samples."""
+    return sf.info(os.fspath(path))
+
+
+class AudioReader:
+    """Streams one audio file as mono float32 blocks at ``sample_rate``.
+
+    Iterate :meth:`blocks` once; afterwards :attr:`stats` holds the level statistics.
+    ``channel`` picks one source channel; None mixes all channels down to mono.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        sample_rate: int = DEFAULT_SAMPLE_RATE,
+        block_s: float = DEFAULT_BLOCK_S,
+        channel: int | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.info = audio_info(self.path)
+        if channel is not None and not 0 <= channel < self.info.channels:
+            raise ValueError(
+                f"{self.path}: channel {channel} requested, the file has {self.info.channels}"
+            )
+        if block_s <= 0:
+            raise ValueError(f"block_s must be > 0, got {block_s}")
+        self.sample_rate = int(sample_rate)
+        self.block_frames = max(1, int(round(block_s * self.info.samplerate)))
+        self.channel = channel
+        self._stats: AudioStats | None = None
+
+    @property
+    def stats(self) -> AudioStats:
+        if self._stats is None:
+            raise RuntimeError("AudioReader.stats is available after blocks() is exhausted")
+        return self._stats
+
+    def blocks(self) -> Iterator[np.ndarray]:
+        """Yield mono float32 blocks at the target rate; the last flushes the resampler."""
+        meter = _LevelMeter()
+        resampler = self._resampler()
+        for block in sf.blocks(
+            os.fspath(self.path), blocksize=self.block_frames, dtype="float32", always_2d=True
+        ):
+            source = block[:, self.channel] if self.channel is not None else block
+            meter.add(source)
+            mono = np.ascontiguousarray(source if source.ndim == 1 else source.mean(axis=1))
+            out = resampler.resample_chunk(mono) if resampler else mono
+            if out.size:
+                yield out.astype(np.float32, copy=False)
+        if resampler is not None:
+            tail = resampler.resample_chunk(np.zeros(0, dtype=np.float32), last=True)
+            if tail.size:
+                yield tail.astype(np.float32, copy=False)
+        self._stats = meter.stats(self.info)
+
+    def _resampler(self) -> soxr.ResampleStream | None:
+        if self.info.samplerate == self.sample_rate:
+            return None
+        return soxr.ResampleStream(
+            self.info.samplerate, self.sample_rate, 1, dtype="float32", quality=RESAMPLE_QUALITY
+        )
+
+
+class _LevelMeter:
+    """Running peak, sum of squares and clipped-sample count over streamed blocks."""
+
+    def __init__(self) -> None:
+        self.peak = 0.0
+        self.sum_squares = 0.0
+        self.clipped = 0
+        self.count = 0
+
+    def add(self, samples: np.ndarray) -> None:
+        if not samples.size:
+            return
+        magnitude = np.abs(samples)
+        self.peak = max(self.peak, float(magnitude.max()))
+        self.sum_squares += float(np.square(samples, dtype=np.float64).sum())
+        self.clipped += int(np.count_nonzero(magnitude >= CLIP_LEVEL))
+        self.count += samples.size
+
+    def stats(self, info: sf._SoundFileInfo) -> AudioStats:
+        rms = math.sqrt(self.sum_squares / self.count) if self.count else 0.0
+        rms_dbfs = _dbfs(rms)
+        return AudioStats(
+            source_rate=int(info.samplerate),
+            channels=int(info.channels),
+            subtype=str(info.subtype),
+            duration_s=info.frames / info.samplerate,
+            peak_dbfs=_dbfs(self.peak),
+            rms_dbfs=rms_dbfs,
+            clipped_fraction=self.clipped / self.count if self.count else 0.0,
+            silent=rms_dbfs < SILENT_RMS_DBFS,
+        )
+
+
+def _dbfs(level: float) -> float:
+    return 20.0 * math.log10(level) if level > 0 else -math.inf
+
+
+def iter_audio_blocks(
+    path: str | os.PathLike,
+    sample_rate: int = DEFAULT_SAMPLE_RATE,
+    block_s: float = DEFAULT_BLOCK_S,
+    channel: int | None = None,
+) -> Iterator[np.ndarray]:
+    """Mono float32 blocks of ``path`` at ``sample_rate`` (see :class:`AudioReader`)."""
+    return AudioReader(path, sample_rate, block_s, channel).blocks()
+
+
+def load_audio(
+    path: str | os.PathLike,
+    sample_rate: int = DEFAULT_SAMPLE_RATE,
+    channel: int | None = None,
+    block_s: float = DEFAULT_BLOCK_S,
+) -> tuple[np.ndarray, AudioStats]:
+    """Whole file as one mono float32 array at ``sample_rate``, plus its statistics."""
+    reader = AudioReader(path, sample_rate, block_s, channel)
+    blocks = list(reader.blocks())
+    samples = np.concatenate(blocks) if blocks else np.zeros(0, dtype=np.float32)
+    return samples, reader.stats

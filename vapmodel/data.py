@@ -1,0 +1,329 @@
+"""Training windows from vapdata shards: a WebDataset pipeline of small stages.
+
+    shards of one split/fold (splits.json, corpus/language selection)
+      -> shard order (seeded, per epoch) -> this rank's and worker's share
+      -> tar samples (webdataset) -> chunks (vapdata.shards.decode_sample)
+      -> windows: 10 s context + 2 s future VA, every 0.5 s of the chunk
+      -> seeded shuffle buffer -> speaker swap (audio, faces, masks, VA together)
+      -> batches -> backbone input features (MFCC / log-mel, computed in the worker)
+
+Every rank gets the same number of batches per epoch (DDP needs it): each
+(rank, worker) slot cycles through its shards until it has produced its quota, which
+comes from the window count of the whole split. Evaluation streams go through every
+window once, in order, without augmentation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import webdataset as wds
+from torch import Tensor
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from vapdata.shards import ChunkLayout, decode_sample
+from vapmodel.backbones.base import SAMPLES_PER_FRAME
+from vapmodel.config import DataConfig
+
+FeatureFn = Callable[[Tensor, Tensor], dict[str, Tensor]]
+
+
+@dataclass(frozen=True)
+class WindowSpec:
+    """Window geometry in frames (model input = context, label look-ahead = future) and the
+    chunk layout of the shards, which decides which chunk owns a window so that no window
+    is read twice."""
+
+    frame_hz: int = 25
+    context_frames: int = 250
+    future_frames: int = 50
+    stride_s: float = 0.5
+    layout: ChunkLayout = ChunkLayout()
+
+    @classmethod
+    def from_config(cls, config: DataConfig, layout: ChunkLayout | None = None) -> WindowSpec:
+        hz = config.frame_hz
+        layout = layout or ChunkLayout(frame_hz=hz)
+        return cls(
+            hz,
+            int(round(config.context_s * hz)),
+            int(round(config.future_s * hz)),
+            config.stride_s,
+            layout,
+        )
+
+    @property
+    def window_frames(self) -> int:
+        return self.context_frames + self.future_frames
+
+    @property
+    def stride_frames(self) -> Fraction:
+        return Fraction(self.stride_s).limit_denominator(1000) * self.frame_hz
+
+
+def window_starts(chunk_index: int, chunk_start: int, n_frames: int, spec: WindowSpec) -> list[int]:
+    """Chunk-relative start frames of the windows this chunk owns.
+
+    Windows start at session frame ``floor(j · stride_s · frame_hz)`` (multiples of the
+    stride in session time; at 25 Hz a 0.5 s stride alternates 12 and 13 frames). A
+    chunk owns the windows that start before the next chunk does and fit inside it.
+    """
+    stride = spec.stride_frames
+    next_chunk = spec.layout.window_start_frame((chunk_index + 1) * spec.layout.windows_per_chunk)
+    j = math.ceil(chunk_start / stride)
+    starts = []
+    while (start := math.floor(j * stride)) < next_chunk and start - chunk_start + spec.window_frames <= n_frames:
+        local = start - chunk_start
+        starts.append(local)
+        j += 1
+    return starts
+
+
+def layout_from_build_config(shards_dir: Path) -> ChunkLayout:
+    """The chunk layout the shards were built with (``build_config.json``), else the default."""
+    path = Path(shards_dir) / "build_config.json"
+    found = _find_layout(json.loads(path.read_text())) if path.is_file() else None
+    return ChunkLayout(**found) if found else ChunkLayout()
+
+
+def _find_layout(node: Any) -> dict | None:
+    keys = ("chunk_s", "window_s", "stride_s", "frame_hz")
+    if isinstance(node, dict):
+        if all(k in node for k in keys[:3]):
+            return {k: node[k] for k in keys if k in node}
+        for value in node.values():
+            if (found := _find_layout(value)) is not None:
+                return found
+    return None
+
+
+def count_windows(n_frames: int, spec: WindowSpec) -> int:
+    """Windows of a session of ``n_frames``, as the loader cuts them from its chunks."""
+    return sum(len(window_starts(c.index, c.start_frame, c.n_frames, spec)) for c in spec.layout.chunks(n_frames))
+
+
+def audio_channels_first(audio: np.ndarray) -> np.ndarray:
+    """Chunk audio as (2, samples) float32, whichever way round it was stored."""
+    audio = np.asarray(audio)
+    if audio.ndim != 2 or 2 not in audio.shape:
+        raise ValueError(f"expected stereo audio, got shape {audio.shape}")
+    if audio.shape[0] != 2:
+        audio = audio.T
+    if audio.dtype.kind == "i":
+        audio = audio.astype(np.float32) / 32768.0
+    return np.ascontiguousarray(audio, dtype=np.float32)
+
+
+def cut_windows(chunk: Any, spec: WindowSpec) -> Iterator[dict[str, Any]]:
+    """Windows of one decoded chunk: inputs over the context, VA over context + future."""
+    audio = audio_channels_first(chunk.audio)
+    faces = np.asarray(chunk.faces)  # (2, F, 112, 112) uint8
+    mask = np.asarray(chunk.mask, dtype=bool)  # (F, 2)
+    va = np.asarray(chunk.va, dtype=np.float32)  # (F, 2)
+    meta = chunk.meta
+    for start in window_starts(int(meta["chunk_index"]), int(meta["start_frame"]), len(va), spec):
+        end = start + spec.context_frames
+        yield {
+            "audio": audio[:, start * SAMPLES_PER_FRAME : end * SAMPLES_PER_FRAME],
+            "faces": faces[:, start:end],
+            "face_mask": mask[start:end],
+            "va": va[start : start + spec.window_frames],
+            "session": meta["session"],
+            "language": meta.get("language"),
+            "start_s": (int(meta["start_frame"]) + start) / spec.frame_hz,
+        }
+
+
+def swap_window(window: dict[str, Any]) -> dict[str, Any]:
+    """The window with speakers A and B exchanged in audio, faces, face masks and VA together."""
+    swapped = dict(window)
+    swapped["audio"] = window["audio"][::-1]
+    swapped["faces"] = window["faces"][::-1]
+    swapped["face_mask"] = window["face_mask"][:, ::-1]
+    swapped["va"] = window["va"][:, ::-1]
+    return swapped
+
+
+def shuffle_buffer(items: Iterable[Any], size: int, rng: random.Random) -> Iterator[Any]:
+    """Seeded reservoir-style shuffle with a bounded buffer (webdataset's idea, our own RNG)."""
+    buffer: list[Any] = []
+    for item in items:
+        if len(buffer) < size:
+            buffer.append(item)
+            continue
+        i = rng.randrange(len(buffer))
+        buffer[i], item = item, buffer[i]
+        yield item
+    rng.shuffle(buffer)
+    yield from buffer
+
+
+def collate_windows(windows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack windows into tensors: audio (B, 2, S), faces (B, 2, T, H, W), va (B, T + future, 2)."""
+    def stack(key: str) -> Tensor:
+        return torch.from_numpy(np.stack([np.ascontiguousarray(w[key]) for w in windows]))
+
+    return {
+        "audio": stack("audio"),
+        "faces": stack("faces"),
+        "face_mask": stack("face_mask"),
+        "va": stack("va"),
+        "session": [w["session"] for w in windows],
+        "language": [w["language"] for w in windows],
+        "start_s": torch.tensor([w["start_s"] for w in windows]),
+    }
+
+
+def add_features(batch: dict[str, Any], features_fn: FeatureFn | None) -> dict[str, Any]:
+    """Replace raw audio and faces by backbone input features (kept raw when no function)."""
+    if features_fn is None:
+        return batch
+    with torch.no_grad():
+        features = features_fn(batch["audio"], batch["faces"])
+    rest = {k: v for k, v in batch.items() if k not in ("audio", "faces")}
+    return {**rest, "features": features}
+
+
+def decode_chunks(urls: Iterable[str]) -> Iterator[Any]:
+    """Decoded chunks (vapdata.shards.Chunk) of the tar shards ``urls``, in order."""
+    for sample in wds.tarfile_to_samples()(iter([{"url": url} for url in urls])):
+        yield decode_sample(sample)
+
+
+def worker_slot() -> tuple[int, int]:
+    """(this process's slot, number of slots) over DDP ranks × loader workers."""
+    rank, world, _, _ = wds.utils.pytorch_worker_info()
+    info = get_worker_info()
+    worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
+    return rank * workers + worker, world * workers
+
+
+def slot_quota(n_batches: int, slot: int, n_slots: int, world: int) -> int:
+    """Batches this slot yields so that every rank yields exactly ``n_batches``."""
+    workers = n_slots // world
+    worker = slot % workers
+    return n_batches // workers + (1 if worker < n_batches % workers else 0)
+
+
+class WindowStream(IterableDataset):
+    """Batches of windows from a list of shards (see the module docstring for the stages).
+
+    ``batches_per_rank`` set (training): shuffled, augmented, every rank yields exactly
+    that many batches per epoch, cycling through its shards. ``None`` (validation,
+    evaluation): every window once, in order, the last batch may be short.
+    """
+
+    def __init__(
+        self,
+        urls: list[str],
+        spec: WindowSpec,
+        batch_size: int,
+        features_fn: FeatureFn | None = None,
+        batches_per_rank: int | None = None,
+        seed: int = 0,
+        swap_prob: float = 0.0,
+        shuffle_size: int = 0,
+    ) -> None:
+        super().__init__()
+        if not urls:
+            raise ValueError("no shards to read")
+        self.urls = sorted(urls)
+        self.spec = spec
+        self.batch_size = batch_size
+        self.features_fn = features_fn
+        self.batches_per_rank = batches_per_rank
+        self.seed = seed
+        self.swap_prob = swap_prob
+        self.shuffle_size = shuffle_size
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    @property
+    def training(self) -> bool:
+        return self.batches_per_rank is not None
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        slot, n_slots = worker_slot()
+        windows = self._training_windows(slot, n_slots) if self.training else self._eval_windows(slot, n_slots)
+        batches = wds.batched(self.batch_size, collation_fn=collate_windows, partial=not self.training)(windows)
+        if self.training:
+            _, world, _, _ = wds.utils.pytorch_worker_info()
+            quota = slot_quota(self.batches_per_rank, slot, n_slots, world)
+            batches = (batch for batch, _ in zip(batches, range(quota)))
+        for batch in batches:
+            yield add_features(batch, self.features_fn)
+
+    def _eval_windows(self, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
+        for chunk in decode_chunks(self.urls[slot::n_slots]):
+            yield from cut_windows(chunk, self.spec)
+
+    def _training_windows(self, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
+        rng = random.Random(f"{self.seed}-{self.epoch}-{slot}")
+        windows = (
+            swap_window(w) if rng.random() < self.swap_prob else w for w in self._cycled_windows(slot, n_slots)
+        )
+        return shuffle_buffer(windows, self.shuffle_size, rng) if self.shuffle_size > 1 else windows
+
+    def _cycled_windows(self, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
+        """Windows of this slot's shards, reshuffled on every pass, forever (the quota ends the epoch)."""
+        order = list(self.urls)
+        random.Random(f"{self.seed}-{self.epoch}").shuffle(order)  # same order on every rank
+        mine = order[slot::n_slots] or [order[slot % len(order)]]
+        rng = random.Random(f"{self.seed}-{self.epoch}-{slot}-shards")
+        while True:
+            produced = 0
+            for chunk in decode_chunks(mine):
+                for window in cut_windows(chunk, self.spec):
+                    produced += 1
+                    yield window
+            if not produced:
+                raise ValueError(f"shards {mine} hold no chunk long enough for one window")
+            rng.shuffle(mine)
+
+
+class EpochDataLoader(DataLoader):
+    """DataLoader that tells its :class:`WindowStream` the epoch before workers start.
+
+    Lightning sets epochs on samplers only; an iterable dataset needs it before
+    ``iter()`` copies it into the worker processes. ``epoch_fn`` gives the epoch (the
+    trainer's, so a resumed run continues the same shuffling); by default, a count of
+    passes.
+    """
+
+    def __init__(self, dataset: WindowStream, epoch_fn: Callable[[], int] | None = None, **kwargs: Any) -> None:
+        super().__init__(dataset, batch_size=None, **kwargs)
+        self._epoch_fn = epoch_fn
+        self._passes = 0
+
+    def __iter__(self):
+        epoch = self._epoch_fn() if self._epoch_fn is not None else self._passes
+        self.dataset.set_epoch(epoch)
+        self._passes += 1
+        return super().__iter__()
+
+
+def make_loader(
+    stream: WindowStream, num_workers: int, epoch_fn: Callable[[], int] | None = None
+) -> EpochDataLoader:
+    """A loader over ``stream`` with as many workers as there are shards to share (at most)."""
+    workers = min(num_workers, len(stream.urls))
+    return EpochDataLoader(
+        stream, epoch_fn=epoch_fn, num_workers=workers, pin_memory=torch.cuda.is_available(),
+        prefetch_factor=2 if workers else None,
+    )
+
+
+def shard_path(shards_dir: Path, name: str) -> str:
+    """Path of a shard listed in the index, as a string for webdataset."""
+    return str(Path(shards_dir) / name)

@@ -1,0 +1,255 @@
+"""MM-VAP: a shared per-speaker backbone, causal inter-speaker attention, VAP and VA heads.
+
+Shapes (B batch, T frames at the model rate, 2 speakers, D = ``ModelConfig.dim``)::
+
+    audio (B, 2, 640·T), faces (B, 2, T, 112, 112)
+      -> backbone per speaker      H (B, 2, T, dim_backbone) -> projected to (B, 2, T, D)
+      -> inter-speaker layers      self-attention within a speaker, cross-attention to the
+                                   other one, both with ALiBi and a context limit in seconds
+      -> z = Linear(concat(x_A, x_B))                     (B, T, D)
+      -> VAP head: 256 projection-window classes          (B, T, 256)
+      -> VA head: one logit per speaker (from x_A, x_B)   (B, T, 2)
+
+The inter-speaker layers are shared between the speakers, so swapping the speakers'
+inputs swaps their streams. Causal by default: with ``causal: false`` every attention
+also looks ahead within the context limit (the paper's non-causal setting).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from vapmodel.backbones.base import Backbone
+from vapmodel.config import Config, LossConfig, ModelConfig
+from vapmodel.objective import VAPCodec, semantic_loss, va_loss, vap_loss
+
+MID_GREY = 128  # what the shards hold for frames without a face; used to blank the video
+
+
+@dataclass
+class ModelOutput:
+    """Logits of one forward pass."""
+
+    vap_logits: Tensor  # (B, T, n_classes)
+    va_logits: Tensor  # (B, T, 2)
+
+
+def alibi_slopes(heads: int) -> Tensor:
+    """Per-head ALiBi slopes 2^(-8 i / heads), i = 1 … heads (the geometric sequence of ALiBi)."""
+    return torch.tensor([2.0 ** (-8.0 * (i + 1) / heads) for i in range(heads)])
+
+
+def attention_bias(
+    n_frames: int, slopes: Tensor, context_frames: int, causal: bool, device: torch.device | None = None
+) -> Tensor:
+    """Additive attention bias (heads, T, T): −slope·distance inside the context, −inf outside.
+
+    Query i may attend key j when 0 <= i − j < context_frames (causal) or
+    |i − j| < context_frames (non-causal). The diagonal is always allowed.
+    """
+    positions = torch.arange(n_frames, device=device)
+    distance = positions[:, None] - positions[None, :]  # i - j
+    allowed = distance.abs() < context_frames
+    if causal:
+        allowed &= distance >= 0
+    bias = -slopes.to(device)[:, None, None] * distance.abs()[None].float()
+    return bias.masked_fill(~allowed[None], float("-inf"))
+
+
+class Attention(nn.Module):
+    """Multi-head attention with explicit q/k/v/out Linear layers (so LoRA can target them)."""
+
+    def __init__(self, dim: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.dropout = dropout
+        self.q_proj = nn.Linear(dim, dim)
+        self.k_proj = nn.Linear(dim, dim)
+        self.v_proj = nn.Linear(dim, dim)
+        self.out_proj = nn.Linear(dim, dim)
+
+    def forward(self, query: Tensor, key: Tensor, bias: Tensor) -> Tensor:
+        b, t, d = query.shape
+        q, k, v = (
+            proj(x).view(b, x.shape[1], self.heads, d // self.heads).transpose(1, 2)
+            for proj, x in ((self.q_proj, query), (self.k_proj, key), (self.v_proj, key))
+        )
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=bias.to(q.dtype), dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.out_proj(out.transpose(1, 2).reshape(b, t, d))
+
+
+class InterSpeakerLayer(nn.Module):
+    """Pre-LN block: self-attention in a speaker's stream, cross-attention to the other's, FFN."""
+
+    def __init__(self, dim: int, heads: int, ffn_mult: int, dropout: float) -> None:
+        super().__init__()
+        self.self_norm = nn.LayerNorm(dim)
+        self.self_attn = Attention(dim, heads, dropout)
+        self.cross_norm = nn.LayerNorm(dim)
+        self.cross_attn = Attention(dim, heads, dropout)
+        self.ffn_norm = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(
+            nn.Linear(dim, ffn_mult * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(ffn_mult * dim, dim)
+        )
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, bias: Tensor) -> Tensor:
+        """x (B, 2, T, D): both speakers; each attends to itself, then to the other speaker."""
+        b, s, t, d = x.shape
+        flat = x.reshape(b * s, t, d)
+        h = self.self_norm(flat)
+        flat = flat + self.drop(self.self_attn(h, h, bias))
+        other = flat.view(b, s, t, d).flip(1).reshape(b * s, t, d)  # A <-> B
+        flat = flat + self.drop(self.cross_attn(self.cross_norm(flat), self.cross_norm(other), bias))
+        flat = flat + self.drop(self.ffn(self.ffn_norm(flat)))
+        return flat.view(b, s, t, d)
+
+
+class MMVAP(nn.Module):
+    """Multimodal VAP around any :class:`Backbone`."""
+
+    def __init__(
+        self,
+        backbone: Backbone,
+        config: ModelConfig | None = None,
+        frame_hz: int = 25,
+        bin_times: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8),
+    ) -> None:
+        super().__init__()
+        self.config = config or ModelConfig()
+        self.frame_hz = frame_hz
+        self.codec = VAPCodec(frame_hz, bin_times)
+        if self.config.causal and not backbone.causal:
+            raise ValueError(
+                f"{type(backbone).__name__} is not causal; build it causal or set model.causal: false"
+            )
+        self.backbone = backbone
+        dim = self.config.dim
+        self.in_proj = nn.Identity() if backbone.dim == dim else nn.Linear(backbone.dim, dim)
+        self.layers = nn.ModuleList(
+            InterSpeakerLayer(dim, self.config.heads, self.config.ffn_mult, self.config.dropout)
+            for _ in range(self.config.layers)
+        )
+        self.register_buffer("slopes", alibi_slopes(self.config.heads), persistent=False)
+        self.out_norm = nn.LayerNorm(dim)
+        self.combine = nn.Linear(2 * dim, dim)
+        self.vap_head = nn.Linear(dim, self.codec.n_classes)
+        self.va_head = nn.Linear(dim, 1)
+
+    @property
+    def causal(self) -> bool:
+        return self.config.causal
+
+    @property
+    def context_frames(self) -> int:
+        return max(1, int(round(self.config.context_limit_s * self.frame_hz)))
+
+    def head_modules(self) -> list[str]:
+        """Names of the top-level modules MM-VAP adds around the backbone (always trainable)."""
+        return [name for name, _ in self.named_children() if name != "backbone"]
+
+    def input_features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
+        """Backbone features (B, 2, …) per speaker from audio (B, 2, S) and faces (B, 2, T, H, W).
+
+        Applies the modality ablation first: ``audio`` blanks the faces to mid-grey,
+        ``video`` silences the audio. No learnable weights: safe in loader workers.
+        """
+        if self.config.modality == "audio":
+            faces = torch.full_like(faces, MID_GREY)
+        elif self.config.modality == "video":
+            audio = torch.zeros_like(audio)
+        b, s = audio.shape[:2]
+        features = self.backbone.features(audio.flatten(0, 1), faces.flatten(0, 1))
+        return {name: value.unflatten(0, (b, s)) for name, value in features.items()}
+
+    def forward(self, features: dict[str, Tensor]) -> ModelOutput:
+        """Logits from per-speaker features (each (B, 2, …), as :meth:`input_features` gives)."""
+        first = next(iter(features.values()))
+        b, s = first.shape[:2]
+        embeddings = self.backbone.encode(**{k: v.flatten(0, 1) for k, v in features.items()})
+        x = self.in_proj(embeddings).unflatten(0, (b, s))  # (B, 2, T, D)
+        bias = attention_bias(x.shape[2], self.slopes, self.context_frames, self.causal, x.device)
+        for layer in self.layers:
+            x = layer(x, bias)
+        x = self.out_norm(x)
+        z = self.combine(torch.cat([x[:, 0], x[:, 1]], dim=-1))
+        return ModelOutput(vap_logits=self.vap_head(z), va_logits=self.va_head(x).squeeze(-1).transpose(1, 2))
+
+    def predict(self, audio: Tensor, faces: Tensor) -> ModelOutput:
+        """Forward pass from raw audio and faces."""
+        return self(self.input_features(audio, faces))
+
+    def train(self, mode: bool = True) -> MMVAP:
+        """Keep a frozen or LoRA-adapted backbone in eval mode (its normalisation statistics stay)."""
+        super().train(mode)
+        if self.config.finetune != "full":
+            self.backbone.eval()
+        return self
+
+
+def compute_losses(
+    output: ModelOutput, va: Tensor, codec: VAPCodec, config: LossConfig, mask: Tensor | None = None
+) -> dict[str, Tensor]:
+    """L = L_VA + L_VAP + mu·L_sem for frames that have a full label window.
+
+    ``va`` (B, T + horizon, 2) holds the VA of the input frames and of the future after
+    them; frames whose label window runs past ``va`` get no label and are masked, as are
+    frames where ``mask`` (B, T) is False.
+    """
+    n_frames = output.vap_logits.shape[1]
+    labels = codec.encode(va)  # (B, len(va) - horizon)
+    n_labelled = min(n_frames, labels.shape[1])
+    labels = labels[:, :n_labelled]
+    vap_logits = output.vap_logits[:, :n_labelled]
+    label_mask = torch.ones_like(labels, dtype=torch.bool) if mask is None else mask[:, :n_labelled]
+    losses = {
+        "vap": vap_loss(vap_logits, labels, label_mask),
+        "va": va_loss(output.va_logits[:, :n_labelled], va[:, :n_labelled], label_mask),
+    }
+    if config.semantic and config.mu > 0:
+        losses["sem"] = semantic_loss(vap_logits, labels, label_mask)
+    losses["loss"] = losses["va"] + losses["vap"] + config.mu * losses.get("sem", 0.0)
+    return losses
+
+
+def configure_finetuning(model: MMVAP) -> MMVAP:
+    """Apply the fine-tuning mode: LoRA on the backbone's targets, a frozen backbone, or all weights.
+
+    The layers MM-VAP adds (projection, inter-speaker attention, heads) stay trainable in
+    every mode; peft would otherwise freeze them (reference §8).
+    """
+    mode = model.config.finetune
+    if mode == "lora":
+        from vapmodel.lora import apply_lora
+
+        model.backbone = apply_lora(model.backbone, r=model.config.lora_r, alpha=model.config.lora_alpha)
+    else:
+        model.backbone.requires_grad_(mode == "full")
+    for name in model.head_modules():
+        getattr(model, name).requires_grad_(True)
+    return model
+
+
+def build_model(config: Config, backbone: Backbone | None = None) -> MMVAP:
+    """MM-VAP from a run config; builds the backbone by name unless one is given."""
+    if backbone is None:
+        from vapmodel.backbones import build_backbone
+
+        options = dict(config.backbone.options)
+        options.setdefault("causal", config.model.causal)
+        backbone = build_backbone(config.backbone.name, **options)
+    model = MMVAP(backbone, config.model, config.data.frame_hz, tuple(config.data.bin_times))
+    return configure_finetuning(model)
+
+
+def count_parameters(model: nn.Module) -> dict[str, int]:
+    """Total and trainable parameter counts."""
+    total = sum(p.numel() for p in model.parameters())
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return {"total": total, "trainable": trainable}
