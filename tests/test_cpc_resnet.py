@@ -179,3 +179,16 @@ def test_tiny_forward_backward_and_input_checks():
     assert no_grad == ["resnet.fc.weight", "resnet.fc.bias"]  # the unused Kinetics head
     with pytest.raises(ValueError, match="640 per frame"):
         model(audio[:, :-10], faces)
+
+
+def test_training_mode_keeps_batchnorm_statistics_frozen_and_causal():
+    model = CPCResNet(CPCResNetConfig.tiny()).train()
+    model.fusion.dropout.p = 0.0
+    model.fusion.attn.dropout = 0.0
+    running = model.resnet.stem[1].running_mean.clone()
+    audio, faces = tiny_inputs()
+    changed = faces.clone()
+    changed[:, 3:] = 0
+    before, after = model(audio, faces), model(audio, changed)
+    assert torch.equal(model.resnet.stem[1].running_mean, running)
+    torch.testing.assert_close(before[:, :3], after[:, :3], atol=1e-6, rtol=0)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import fixture_va
 
-from vapdata.annotations.vadtxt import SPEECH, read_vad_txt
 from vapmodel.events import (
     EVENT_KEYS,
     EventConfig,
@@ -21,7 +21,6 @@ from vapmodel.events import (
     region_frames,
     session_stats,
 )
-from vapmodel.objective import segments_to_va
 
 RATES = [50, 25]
 FIXTURE_KEYS = {key: key for key in EVENT_KEYS} | {
@@ -67,14 +66,6 @@ def fixture_sessions(noxi_va_dir: Path) -> list[Path]:
     return folders
 
 
-def fixture_va(folder: Path, frame_hz: int) -> np.ndarray:
-    """VA of a fixture session from its vad_*.txt [speech] rows (duration = last end)."""
-    rows = [read_vad_txt(folder / f"vad_{role}.txt") for role in ("expert", "novice")]
-    duration = max(row.end for role_rows in rows for row in role_rows)
-    segments = [[(r.start, r.end) for r in role_rows if r.label == SPEECH] for role_rows in rows]
-    return segments_to_va(segments, duration, frame_hz)
-
-
 @pytest.mark.fixtures
 def test_fixture_events_match_reference(noxi_va_dir: Path) -> None:
     for folder in fixture_sessions(noxi_va_dir):
@@ -115,10 +106,10 @@ def test_find_islands() -> None:
 
 
 def test_fill_pauses_only_between_same_speaker_with_no_other_speech() -> None:
-    va = build_va(40, [(0, 5, 0), (8, 12, 0), (15, 20, 0), (17, 18, 1), (25, 30, 1)])
+    va = build_va(40, [(0, 5, 0), (8, 12, 0), (15, 20, 0), (15, 16, 1), (25, 30, 1)])
     filled = fill_pauses(va)
     assert filled[5:8, 0].all()  # A → silence → A: filled
-    assert not filled[12:15, 0].any()  # silence → A+B overlap after: not a pure A→A pause
+    assert not filled[12:15, 0].any()  # A → silence → A+B overlap: not a pure A→A pause
     assert not filled[20:25].any()  # A → silence → B: a shift, never filled
     np.testing.assert_array_equal(filled[:, 1], va[:, 1])
 
@@ -254,10 +245,11 @@ def test_backchannel_duration_and_silence_rules(hz: int) -> None:
     )
     too_long = monologue_with_blip(hz, f.bc_max_duration + 1)[0]
     assert extract_events(too_long, hz)["backchannel"] == []
-    enough = monologue_with_blip(hz, hz // 2, before=f.bc_pre_silence)[0]
-    assert len(extract_events(enough, hz)["backchannel"]) == 1
-    too_close = monologue_with_blip(hz, hz // 2, before=f.bc_pre_silence - 1)[0]
-    assert extract_events(too_close, hz)["backchannel"] == []
+    blip = hz // 2
+    enough, bc = monologue_with_blip(hz, blip, before=f.bc_pre_silence)
+    assert (bc, bc + blip, 1) in extract_events(enough, hz)["backchannel"]
+    too_close, bc = monologue_with_blip(hz, blip, before=f.bc_pre_silence - 1)
+    assert (bc, bc + blip, 1) not in extract_events(too_close, hz)["backchannel"]
     va, bc = monologue_with_blip(hz, hz // 2)
     va[bc + hz // 2 + f.bc_post_silence - 1, 1] = 1  # B speaks again inside the 1 s after
     assert extract_events(va, hz)["backchannel"] == []

@@ -42,7 +42,7 @@ def moving_box(index: int) -> list[float]:
 
 
 class ScriptedDetector(FaceDetector):
-    """Returns scripted boxes per frame index; records which frames it was asked about."""
+    """Returns scripted full-frame boxes per frame index; records the frames it was asked."""
 
     name = "scripted"
 
@@ -51,10 +51,23 @@ class ScriptedDetector(FaceDetector):
         self._boxes_for = boxes_for or (lambda index: [moving_box(index)])
         self.calls: list[int] = []
 
-    def _detect(self, small: np.ndarray) -> np.ndarray:
-        index = int(small[0, 0])
+    def detect(self, frame: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
+        index = int(frame[0, 0])
         self.calls.append(index)
         return np.asarray(self._boxes_for(index), np.float32).reshape(-1, 5)
+
+    def _detect(self, small, sizes):
+        raise AssertionError("not reached: detect() is scripted")
+
+
+class BrightSquareDetector(FaceDetector):
+    """Finds the bounding box of bright pixels, in whatever image the base class gives it."""
+
+    def _detect(self, small: np.ndarray, sizes) -> np.ndarray:
+        ys, xs = np.nonzero(small > 200)
+        if len(xs) == 0:
+            return np.zeros((0, 5))
+        return np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1, 1.0]])
 
 
 def hidden(frames_without_face: set[int]):
@@ -95,7 +108,7 @@ def test_short_gap_interpolated_long_gap_masked():
 
 
 def test_gap_edges_exact_with_sparse_detection():
-    gone = set(range(21, 40))  # longer than max_gap; edges not on the detection grid
+    gone = set(range(23, 40))  # longer than max_gap; edges off the detection grid (0, 5, ...)
     out, _ = run(ScriptedDetector(hidden(gone)), 60, detect_every=5, max_gap=10)
     assert [f.index for f in out if not f.present] == sorted(gone)
 
@@ -137,6 +150,18 @@ def test_look_ahead_is_bounded():
     worst = max(len(pulled) - face.index for face in stream)
     assert worst <= 10 + 13 // 2 + 2
     assert len(pulled) == 200 and stream.stats.n_frames == 200
+
+
+def test_detector_maps_boxes_back_to_the_full_frame():
+    frame = np.full((1080, 1920), 50, np.uint8)
+    frame[300:600, 900:1200] = 255  # a 300 px "face"
+    detector = BrightSquareDetector(long_side=320)
+    truth = np.array([900, 300, 1200, 600])
+    assert detector.detect(frame)[0, :4] == pytest.approx(truth, abs=7)  # whole frame, /6
+    near = np.array([880.0, 310.0, 1170.0, 600.0])  # last box of the track
+    assert detector.detect(frame, near=near)[0, :4] == pytest.approx(truth, abs=4)
+    far = np.array([100.0, 100.0, 400.0, 400.0])  # nothing there: falls back to the frame
+    assert detector.detect(frame, near=far)[0, :4] == pytest.approx(truth, abs=7)
 
 
 def test_crop_is_the_box_region_resized():

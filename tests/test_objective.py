@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import fixture_va
 
-from vapdata.annotations.vadtxt import SPEECH, read_vad_txt
 from vapmodel.objective import (
     VAPCodec,
     bin_frames,
@@ -30,14 +30,6 @@ def fixture_sessions(noxi_va_dir: Path) -> list[Path]:
     folders = sorted(p for p in noxi_va_dir.iterdir() if (p / "reference_labels.npz").is_file())
     assert len(folders) == N_FIXTURE_SESSIONS
     return folders
-
-
-def fixture_va(folder: Path, frame_hz: int) -> np.ndarray:
-    """VA of a fixture session from its vad_*.txt [speech] rows (duration = last end)."""
-    rows = [read_vad_txt(folder / f"vad_{role}.txt") for role in ("expert", "novice")]
-    duration = max(row.end for role_rows in rows for row in role_rows)
-    segments = [[(r.start, r.end) for r in role_rows if r.label == SPEECH] for role_rows in rows]
-    return segments_to_va(segments, duration, frame_hz)
 
 
 def brute_force_label(va: np.ndarray, t: int, frames: list[int], threshold: float = 0.5) -> int:

@@ -514,8 +514,11 @@ class SessionShardWriter:
     def _open_next(self) -> None:
         name = shard_name(self.slug, len(self.written))
         self.shards_dir.mkdir(parents=True, exist_ok=True)
-        self._handle = open(self.shards_dir / (name + PARTIAL_SUFFIX), "wb")
-        self._tar = tarfile.open(fileobj=self._handle, mode="w", format=tarfile.USTAR_FORMAT)
+        # held open across write() calls; closed by _close_current() or abort()
+        self._handle = open(self.shards_dir / (name + PARTIAL_SUFFIX), "wb")  # noqa: SIM115
+        self._tar = tarfile.open(  # noqa: SIM115
+            fileobj=self._handle, mode="w", format=tarfile.USTAR_FORMAT
+        )
         self._size = 0
         self._samples = 0
 

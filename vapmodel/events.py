@@ -538,10 +538,11 @@ def session_stats(
 
 
 def offset_summary(offsets: np.ndarray) -> dict:
-    """Count, overlap share and quartiles of floor-transfer offsets (NaN when none)."""
+    """Count, overlap share and quartiles of floor-transfer offsets (None when there are none)."""
     if len(offsets) == 0:
-        return {"count": 0, "overlap_fraction": float("nan"), "median_s": float("nan"),
-                "q25_s": float("nan"), "q75_s": float("nan")}  # fmt: skip
+        return dict.fromkeys(("overlap_fraction", "median_s", "q25_s", "q75_s"), None) | {
+            "count": 0
+        }
     q25, median, q75 = np.percentile(offsets, [25, 50, 75])
     return {
         "count": int(len(offsets)),

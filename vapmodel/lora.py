@@ -9,8 +9,8 @@ of the MM-VAP reference release). :func:`merge_lora` folds the adapters back int
 weights; :func:`trainable_report` tabulates trainable parameters per module.
 
 For ``nn.MultiheadAttention`` target the whole module (peft >= 0.22 adapts its in- and
-out-projections); its ``out_proj`` alone would be a no-op, because the attention reads
-that weight directly.
+out-projections by merging them around each call; it applies no LoRA dropout there); its
+``out_proj`` alone would be a no-op, because the attention reads that weight directly.
 """
 
 from __future__ import annotations
@@ -102,7 +102,10 @@ def apply_lora(
 
 
 def merge_lora(model: nn.Module) -> nn.Module:
-    """Fold every LoRA adapter into its base weights and remove the peft wrappers, in place."""
+    """Fold every LoRA adapter into its base weights and remove the peft wrappers, in place.
+
+    The merged weights stay frozen like the base weights they replace.
+    """
     wrapped = [name for name, module in model.named_modules() if isinstance(module, BaseTunerLayer)]
     outermost = [name for name in wrapped if not any(_is_under(name, other) for other in wrapped if other != name)]
     for name in outermost:
@@ -114,6 +117,7 @@ def merge_lora(model: nn.Module) -> nn.Module:
         else:
             layer.merge(safe_merge=True)
             base = layer.get_base_layer()
+        base.requires_grad_(False)
         setattr(parent, child, base)
     if hasattr(model, "peft_config"):
         del model.peft_config

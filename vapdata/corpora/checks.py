@@ -10,7 +10,7 @@ def session_problems(session: Session) -> list[str]:
     problems = []
     for speaker in session.speakers:
         if speaker.audio is None:
-            detail = " (features only)" if speaker.features else ""
+            detail = " (features only)" if speaker.features and speaker.video is None else ""
             problems.append(f"no audio for {speaker.role}{detail}")
     return problems
 

@@ -28,30 +28,75 @@ class DetectorError(ValueError):
 
 
 class FaceDetector(ABC):
-    """Base class: downscale, detect on the small frame, map boxes back to full size."""
+    """Base class: downscale, detect on the small frame, map boxes back to full size.
+
+    With ``near`` (the tracked face's last box) detection first runs only in a square of
+    ``search_scale`` x the face size around it, scaled so the face is about
+    ``track_face_px`` pixels, for faces of 0.6-1.6x that size: several times cheaper
+    than the whole frame. Nothing found there: the whole frame is searched.
+    """
 
     name = "custom"
 
-    def __init__(self, long_side: int = 320) -> None:
-        if long_side < 32:
-            raise DetectorError(f"long_side must be >= 32 pixels, got {long_side}")
+    def __init__(
+        self, long_side: int = 320, search_scale: float = 2.5, track_face_px: int = 80
+    ) -> None:
+        if long_side < 32 or track_face_px < 24:
+            raise DetectorError(
+                f"need long_side >= 32 and track_face_px >= 24 pixels, "
+                f"got {long_side} and {track_face_px}"
+            )
         self.long_side = long_side
+        self.search_scale = search_scale
+        self.track_face_px = track_face_px
 
-    def detect(self, frame: np.ndarray) -> np.ndarray:
+    def detect(self, frame: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
         """Faces in a gray uint8 frame as ``(N, 5)``: x0, y0, x1, y1, score (full-frame px)."""
         if frame.ndim != 2:
             raise ValueError(f"face detection needs a gray (H, W) frame, got shape {frame.shape}")
-        scale = min(1.0, self.long_side / max(frame.shape))
-        small = frame
+        if near is not None:
+            boxes = self._detect_near(frame, near)
+            if len(boxes):
+                return boxes
+        return self._detect_scaled(frame, self.long_side / max(frame.shape), None)
+
+    def _detect_near(self, frame: np.ndarray, box: np.ndarray) -> np.ndarray:
+        """Faces of about the size of ``box`` in a search square around it."""
+        side = max(box[2] - box[0], box[3] - box[1], 1.0)
+        cx, cy, half = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2, side * self.search_scale / 2
+        x0, y0 = max(0, int(cx - half)), max(0, int(cy - half))
+        x1, y1 = min(frame.shape[1], int(cx + half) + 1), min(frame.shape[0], int(cy + half) + 1)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return NO_BOXES
+        scale = self.track_face_px / side
+        sizes = (0.6 * side * min(scale, 1.0), 1.6 * side * min(scale, 1.0))
+        boxes = self._detect_scaled(frame[y0:y1, x0:x1], scale, sizes)
+        boxes[:, [0, 2]] += x0
+        boxes[:, [1, 3]] += y0
+        return boxes
+
+    def _detect_scaled(
+        self, image: np.ndarray, scale: float, sizes: tuple[float, float] | None
+    ) -> np.ndarray:
+        """Detect on ``image`` shrunk by ``scale`` (never enlarged); boxes in ``image`` px."""
+        scale = min(1.0, scale)
+        small = image
         if scale < 1.0:
-            small = cv2.resize(frame, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        boxes = np.asarray(self._detect(small), np.float32).reshape(-1, 5)
+            small = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        boxes = np.asarray(self._detect(small, sizes), np.float32).reshape(-1, 5)
+        if sizes is not None and len(boxes):
+            side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+            boxes = boxes[(side >= sizes[0]) & (side <= sizes[1])]
         boxes[:, :4] /= scale
         return boxes
 
     @abstractmethod
-    def _detect(self, small: np.ndarray) -> np.ndarray:
-        """Faces in the downscaled gray frame, ``(N, 5)`` in its own pixels."""
+    def _detect(self, small: np.ndarray, sizes: tuple[float, float] | None) -> np.ndarray:
+        """Faces in the downscaled gray image, ``(N, 5)`` in its pixels.
+
+        ``sizes``: the expected (min, max) face side in those pixels, when known; a
+        detector may use it to search fewer scales (results are filtered by it anyway).
+        """
 
     def describe(self) -> dict[str, Any]:
         """Name and settings, for provenance in build outputs."""
@@ -76,8 +121,10 @@ class HaarDetector(FaceDetector):
         scale_factor: float = 1.1,
         min_neighbors: int = 5,
         min_face: float = 0.1,
+        search_scale: float = 2.5,
+        track_face_px: int = 80,
     ) -> None:
-        super().__init__(long_side)
+        super().__init__(long_side, search_scale, track_face_px)
         path = Path(cascade)
         if not path.is_file():
             path = Path(cv2.data.haarcascades) / cascade
@@ -92,13 +139,17 @@ class HaarDetector(FaceDetector):
         self.min_neighbors = min_neighbors
         self.min_face = min_face  # smallest face side, as a fraction of the frame's short side
 
-    def _detect(self, small: np.ndarray) -> np.ndarray:
-        side = max(1, int(self.min_face * min(small.shape)))
+    def _detect(self, small: np.ndarray, sizes: tuple[float, float] | None) -> np.ndarray:
+        if sizes is None:
+            low, high = max(1, int(self.min_face * min(small.shape))), max(small.shape)
+        else:
+            low, high = int(sizes[0]), int(np.ceil(sizes[1]))
         rects, hits = self._cascade.detectMultiScale2(
             small,
             scaleFactor=self.scale_factor,
             minNeighbors=self.min_neighbors,
-            minSize=(side, side),
+            minSize=(low, low),
+            maxSize=(high, high),
         )
         if len(rects) == 0:
             return NO_BOXES
@@ -112,9 +163,14 @@ class MediaPipeDetector(FaceDetector):
     name = "mediapipe"
 
     def __init__(
-        self, long_side: int = 320, model_selection: int = 1, min_confidence: float = 0.5
+        self,
+        long_side: int = 320,
+        model_selection: int = 1,
+        min_confidence: float = 0.5,
+        search_scale: float = 2.5,
+        track_face_px: int = 80,
     ) -> None:
-        super().__init__(long_side)
+        super().__init__(long_side, search_scale, track_face_px)
         try:
             import mediapipe
         except ImportError as exc:
@@ -129,7 +185,7 @@ class MediaPipeDetector(FaceDetector):
             model_selection=model_selection, min_detection_confidence=min_confidence
         )
 
-    def _detect(self, small: np.ndarray) -> np.ndarray:
+    def _detect(self, small: np.ndarray, sizes: tuple[float, float] | None) -> np.ndarray:
         result = self._model.process(cv2.cvtColor(small, cv2.COLOR_GRAY2RGB))
         height, width = small.shape
         boxes = []
@@ -154,8 +210,10 @@ class YuNetDetector(FaceDetector):
         score_threshold: float = 0.6,
         nms_threshold: float = 0.3,
         top_k: int = 50,
+        search_scale: float = 2.5,
+        track_face_px: int = 80,
     ) -> None:
-        super().__init__(long_side)
+        super().__init__(long_side, search_scale, track_face_px)
         if model_path is None:
             raise DetectorError(
                 "detector 'yunet' needs a model file: pass detector_options={'model_path': "
@@ -175,7 +233,7 @@ class YuNetDetector(FaceDetector):
             raise DetectorError(f"cannot load YuNet model {self.model_path}: {exc}") from exc
         self._input_size: tuple[int, int] | None = None
 
-    def _detect(self, small: np.ndarray) -> np.ndarray:
+    def _detect(self, small: np.ndarray, sizes: tuple[float, float] | None) -> np.ndarray:
         size = (small.shape[1], small.shape[0])
         if size != self._input_size:
             self._model.setInputSize(size)

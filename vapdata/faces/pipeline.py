@@ -170,7 +170,7 @@ class FaceCropStream:
         entry.attempted = True
         joins = self.tracker.alive(entry.index)
         previous, previous_box = self.tracker.last_index, self.tracker.last_box
-        box = self.tracker.choose(entry.index, self.detector.detect(entry.frame))
+        box = self.tracker.choose(entry.index, self._find(entry))
         if box is None:
             if joins:
                 self._backfill(buffer, previous, entry.index)
@@ -184,6 +184,11 @@ class FaceCropStream:
                 gap_entry.box = gap_box
         return True
 
+    def _find(self, entry: _Entry) -> np.ndarray:
+        """Detections on a frame, searched near the tracked face first while it is alive."""
+        near = self.tracker.last_box if self.tracker.alive(entry.index) else None
+        return self.detector.detect(entry.frame, near=near)
+
     def _backfill(self, buffer: deque[_Entry], hit: int, miss: int) -> None:
         """After a miss, detect on the skipped frames since the last hit up to the first miss.
 
@@ -193,7 +198,7 @@ class FaceCropStream:
         for entry in buffer:
             if hit < entry.index < miss and not entry.attempted:
                 entry.attempted = True
-                box = self.tracker.choose(entry.index, self.detector.detect(entry.frame))
+                box = self.tracker.choose(entry.index, self._find(entry))
                 if box is None:
                     return
                 entry.box, entry.detected = box, True

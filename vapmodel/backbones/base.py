@@ -30,6 +30,10 @@ class Backbone(nn.Module):
     lora_targets: tuple[str, ...] = ()
     lora_r: int = 16
     lora_alpha: int = 16
+    # Keep BatchNorm layers in eval mode while training: batch statistics would mix
+    # samples and frames (future ones included, breaking causality), and the pretrained
+    # running statistics are what the weights expect.
+    freeze_batchnorm: bool = True
 
     def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
         """Input features for :meth:`encode` from raw audio and faces (no learnable weights)."""
@@ -41,3 +45,11 @@ class Backbone(nn.Module):
 
     def forward(self, audio: Tensor, faces: Tensor) -> Tensor:
         return self.encode(**self.features(audio, faces))
+
+    def train(self, mode: bool = True) -> Backbone:
+        super().train(mode)
+        if self.freeze_batchnorm:
+            for module in self.modules():
+                if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                    module.eval()
+        return self

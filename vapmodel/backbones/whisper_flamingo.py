@@ -55,7 +55,7 @@ __all__ = [
     "GatedCrossAttentionBlock",
     "WhisperFlamingo",
     "WhisperFlamingoConfig",
-    "build",
+    "build_whisper_flamingo",
     "flamingo_fusion_weights",
 ]
 
@@ -77,10 +77,13 @@ class WhisperFlamingoConfig:
 
     @classmethod
     def tiny(cls, causal: bool = True) -> WhisperFlamingoConfig:
-        """A configuration that runs forward and backward on a CPU in about a second."""
+        """A configuration that runs forward and backward on a CPU in about a second.
+
+        Heads are 64-dimensional as in the real sizes, so its checkpoints load like theirs.
+        """
         return cls(
-            whisper=WhisperDims(n_mels=80, n_ctx=1500, width=32, heads=2, layers=2),
-            avhubert=AVHubertDims(width=32, layers=2, heads=2, ffn=64, conv_pos=8, conv_pos_groups=4,
+            whisper=WhisperDims(n_mels=80, n_ctx=1500, width=128, heads=2, layers=2),
+            avhubert=AVHubertDims(width=64, layers=2, heads=1, ffn=128, conv_pos=8, conv_pos_groups=4,
                                   resnet_channels=4),
             fusion_layers=1,
             dim=16,
@@ -246,22 +249,24 @@ def flamingo_fusion_weights(state: Mapping[str, Tensor], fusion_layers: int) -> 
     return {key: value for key, value in weights.items() if value is not None}
 
 
-def build(
+def build_whisper_flamingo(
+    size: str = "base",
+    causal: bool = True,
     whisper_size: str = "small",
     avhubert_size: str = "large",
     fusion_layers: int = 2,
     dim: int = 256,
-    causal: bool = True,
     whisper_checkpoint: str | None = None,
     avhubert_checkpoint: str | None = None,
     flamingo_checkpoint: str | None = None,
-    tiny: bool = False,
 ) -> WhisperFlamingo:
-    """The backbone from config options (``backbone.options`` in a run config).
+    """The backbone from config options (``backbone.options`` of a run config).
 
-    With any checkpoint, sizes come from the checkpoints; ``tiny`` builds the test size.
+    ``size="tiny"``: the random test-sized network. Otherwise Whisper ``whisper_size`` +
+    AV-HuBERT ``avhubert_size``; with checkpoints (see :meth:`WhisperFlamingo.from_pretrained`)
+    the sizes come from the files (``whisper_size`` still names the heads of Lightning files).
     """
-    if tiny:
+    if size == "tiny":
         return WhisperFlamingo(replace(WhisperFlamingoConfig.tiny(causal), dim=dim))
     if whisper_checkpoint or avhubert_checkpoint or flamingo_checkpoint:
         return WhisperFlamingo.from_pretrained(

@@ -1,0 +1,143 @@
+"""Shared causal building blocks: convolutions, cumulative layer norm, attention masks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from vapmodel.backbones.causal import (
+    CausalConv1d,
+    CausalConv2d,
+    CausalConv3d,
+    GlobalLayerNorm,
+    causal_attention_mask,
+    causal_padding,
+    cumulative_mean,
+    pad_time,
+    set_causal,
+)
+
+
+def perturb_after(x: torch.Tensor, t: int, dim: int) -> torch.Tensor:
+    """Copy of ``x`` with every element after index t along ``dim`` replaced."""
+    y = x.clone()
+    index = [slice(None)] * x.dim()
+    index[dim] = slice(t + 1, None)
+    y[tuple(index)] = torch.randn_like(y[tuple(index)]) * 10
+    return y
+
+
+@pytest.mark.parametrize(
+    ("kernel", "stride", "dilation", "expected"),
+    [(3, 1, 1, (2, 0)), (5, 1, 2, (8, 0)), (3, 2, 1, (1, 1)), (4, 2, 1, (2, 1)), (1, 2, 1, (0, 0))],
+)
+def test_causal_padding(kernel, stride, dilation, expected):
+    assert causal_padding(kernel, stride, dilation) == expected
+
+
+def test_pad_time_pads_the_requested_axis():
+    x = torch.ones(2, 3, 4)
+    y = pad_time(x, 2, 1, dim=1)
+    assert y.shape == (2, 6, 4)
+    assert y[:, :2].abs().sum() == 0 and y[:, -1].abs().sum() == 0 and torch.equal(y[:, 2:5], x)
+
+
+def test_conv1d_non_causal_is_plain_conv_and_loads_its_weights():
+    torch.manual_seed(0)
+    plain = nn.Conv1d(3, 4, 5, padding=2)
+    ours = CausalConv1d(3, 4, 5, padding=2, causal=False)
+    ours.load_state_dict(plain.state_dict(), strict=True)
+    x = torch.randn(2, 3, 11)
+    torch.testing.assert_close(ours(x), plain(x))
+    ours.causal = True
+    assert ours(x).shape == plain(x).shape
+    assert not torch.allclose(ours(x), plain(x))
+
+
+@pytest.mark.parametrize("t", [0, 5, 9])
+def test_conv1d_causal_ignores_future(t):
+    torch.manual_seed(0)
+    conv = CausalConv1d(2, 3, 3, padding=1, dilation=2, groups=1)
+    x = torch.randn(1, 2, 12)
+    y, y2 = conv(x), conv(perturb_after(x, t, dim=2))
+    torch.testing.assert_close(y2[..., : t + 1], y[..., : t + 1], atol=0, rtol=0)
+    assert (y2[..., t + 1 :] - y[..., t + 1 :]).abs().max() > 1e-3
+
+
+def test_strided_conv2d_output_sees_only_its_own_block():
+    torch.manual_seed(0)
+    conv = CausalConv2d(1, 2, 3, stride=2, padding=1)  # time is the last axis
+    x = torch.randn(1, 1, 6, 12)
+    y = conv(x)
+    assert y.shape == (1, 2, 3, 6)
+    for j in range(5):
+        y2 = conv(perturb_after(x, 2 * j + 1, dim=3))
+        torch.testing.assert_close(y2[..., : j + 1], y[..., : j + 1], atol=0, rtol=0)
+        assert (y2[..., j + 1 :] - y[..., j + 1 :]).abs().max() > 1e-3
+
+
+def test_conv3d_time_axis_is_causal_and_space_stays_centred():
+    torch.manual_seed(0)
+    conv = CausalConv3d(1, 2, (5, 3, 3), padding=(2, 1, 1))
+    plain = nn.Conv3d(1, 2, (5, 3, 3), padding=(2, 1, 1))
+    plain.load_state_dict(conv.state_dict())
+    x = torch.randn(1, 1, 8, 6, 6)
+    y = conv(x)
+    assert y.shape == plain(x).shape
+    torch.testing.assert_close(conv(perturb_after(x, 3, dim=2))[:, :, :4], y[:, :, :4], atol=0, rtol=0)
+    # Delayed by the kernel's look-ahead, the causal output is the centred one.
+    torch.testing.assert_close(y[:, :, 4:], plain(x)[:, :, 2:6], atol=1e-6, rtol=0)
+
+
+def test_causal_conv_rejects_string_padding():
+    with pytest.raises(ValueError, match="integer zero padding"):
+        CausalConv1d(1, 1, 3, padding="same")
+
+
+def test_cumulative_mean():
+    x = torch.randn(2, 3, 7)
+    expected = torch.stack([x[..., : t + 1].mean(-1) for t in range(7)], dim=-1)
+    torch.testing.assert_close(cumulative_mean(x, dim=-1), expected)
+
+
+def test_global_layer_norm_matches_conv_tasnet_and_causal_uses_the_past_only():
+    torch.manual_seed(0)
+    norm = GlobalLayerNorm(4, causal=False)
+    with torch.no_grad():
+        norm.gamma.normal_()
+        norm.beta.normal_()
+    x = torch.randn(2, 4, 9) * 3 + 1
+    mean = x.mean(dim=(1, 2), keepdim=True)
+    var = ((x - mean) ** 2).mean(dim=(1, 2), keepdim=True)
+    torch.testing.assert_close(norm(x), norm.gamma * (x - mean) / torch.sqrt(var + 1e-8) + norm.beta)
+    norm.causal = False
+    prefix_last = torch.stack([norm(x[..., : t + 1])[..., -1] for t in range(9)], dim=-1)
+    norm.causal = True
+    torch.testing.assert_close(norm(x), prefix_last, atol=1e-5, rtol=1e-5)
+
+
+def test_attention_mask_blocks_future_keys():
+    torch.manual_seed(0)
+    attention = nn.MultiheadAttention(8, 2, batch_first=True).eval()
+    x = torch.randn(1, 10, 8)
+    mask = causal_attention_mask(10)
+    y = attention(x, x, x, attn_mask=mask)[0]
+    y2 = attention(x, perturb_after(x, 4, 1), perturb_after(x, 4, 1), attn_mask=mask)[0]
+    torch.testing.assert_close(y2[:, :5], y[:, :5], atol=1e-6, rtol=0)
+    additive = causal_attention_mask(10, dtype=torch.float32)
+    torch.testing.assert_close(attention(x, x, x, attn_mask=additive)[0], y)
+
+
+def test_attention_mask_context_limit():
+    mask = causal_attention_mask(6, max_context=2)
+    allowed = [set(torch.nonzero(~mask[i]).flatten().tolist()) for i in range(6)]
+    assert allowed == [{0}, {0, 1}, {0, 1, 2}, {1, 2, 3}, {2, 3, 4}, {3, 4, 5}]
+
+
+def test_set_causal_switches_every_block():
+    model = nn.Sequential(CausalConv1d(2, 2, 3, padding=1), GlobalLayerNorm(2), CausalConv2d(2, 2, 3))
+    set_causal(model, False)
+    assert [m.causal for m in model] == [False, False, False]
+    set_causal(model, True)
+    assert [m.causal for m in model] == [True, True, True]

@@ -1,0 +1,360 @@
+"""Voice activity per speaker: speech segments (seconds) from the best source a session has.
+
+Sources, tried in this order by ``source="auto"`` (both speakers must have the source):
+
+1. ``nova``: a NOVA scheme (``scheme=``, default ``voiceactivity``; any annotator unless
+   ``annotator=``). DISCRETE: the ``VOICE`` item if the scheme has one, else every label
+   but GARBAGE; FREE (e.g. ``transcription``): every non-empty label.
+2. ``transcript``: the MultiMediate ``<role>.audio.transcript.annotation.csv``.
+3. ``vadtxt``: the layout C ``vad_<role>.txt`` speech rows.
+4. ``vad``: a voice-activity detector on each speaker's audio (``webrtc`` default,
+   ``silero`` with the optional extra), with a cross-talk guard: where both channels
+   look active and one is ``crosstalk_margin_db`` quieter than the other, the quieter one
+   is taken as the partner's leakage into the microphone and dropped.
+
+Every source goes through the same :class:`SegmentHygiene`; the source used is recorded
+(e.g. ``nova:voiceactivity:gold``, ``vad:webrtc``). Frames come from the objective's
+segment-to-frame rule (:func:`vapmodel.objective.segments_to_va`).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vapdata.annotations.csv import read_nova_csv, read_transcript
+from vapdata.annotations.nova import (
+    Annotation,
+    SchemeType,
+    parse_annotation_filename,
+    read_annotation,
+)
+from vapdata.annotations.vadtxt import speech_segments
+from vapdata.media.audio import audio_info, iter_audio_blocks
+from vapdata.session import Session, Speaker
+
+SOURCES = ("nova", "transcript", "vadtxt", "vad")
+DEFAULT_SCHEMES = ("voiceactivity", "va")  # tried when no scheme is named ("va": manifests)
+SPEECH_ITEM = "VOICE"
+VAD_BACKENDS = ("webrtc", "silero")
+VAD_SAMPLE_RATE = 16000
+
+Segments = list[tuple[float, float]]
+
+
+class VASourceError(ValueError):
+    """The requested VA source is not available for a session; the message says why."""
+
+
+@dataclass(frozen=True)
+class SegmentHygiene:
+    """Clean-up applied to every speaker's segments, whatever their source.
+
+    - ``min_gap_s`` (0.05): pauses shorter than this inside one speaker's speech are
+      filled. 50 ms is below a 25 Hz frame and far below the 0.25 s minimum silence of
+      a shift/hold event, so it removes detector flicker without creating or removing
+      turn-taking events.
+    - ``min_speech_s`` (0.05): speech stretches shorter than this (after merging) are
+      dropped as clicks; every backchannel is longer.
+    - ``clip`` (True): segments are clipped to [0, session duration].
+    """
+
+    min_gap_s: float = 0.05
+    min_speech_s: float = 0.05
+    clip: bool = True
+
+
+@dataclass(frozen=True)
+class VadSettings:
+    """The audio VAD used when a session has no annotation-based VA.
+
+    ``mode`` is webrtcvad's aggressiveness (0-3); ``frame_ms`` its frame (10/20/30);
+    ``crosstalk_margin_db``: how much quieter than the partner's channel a frame must
+    be to count as leakage (None turns the guard off); silero's ``threshold``.
+    """
+
+    backend: str = "webrtc"
+    mode: int = 2
+    frame_ms: int = 30
+    crosstalk_margin_db: float | None = 10.0
+    threshold: float = 0.5
+
+
+@dataclass
+class SessionVA:
+    """Speech segments of speaker A and B, and where they came from."""
+
+    segments: tuple[Segments, Segments]
+    source: str
+    duration_s: float | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def frames(self, frame_hz: float, duration_s: float | None = None) -> np.ndarray:
+        """(N, 2) uint8 VA frames at ``frame_hz`` by the objective's conversion."""
+        from vapmodel.objective import segments_to_va
+
+        duration = duration_s if duration_s is not None else self.duration_s
+        if duration is None:
+            duration = max((end for track in self.segments for _, end in track), default=0.0)
+        return segments_to_va(self.segments, duration, frame_hz)
+
+    def to_json(self) -> dict:
+        """``{"a": [[s, e], ...], "b": [...]}`` as the shard format stores segments."""
+        return {key: [[s, e] for s, e in track] for key, track in zip("ab", self.segments)}
+
+
+# --- segment hygiene -------------------------------------------------------------------
+
+
+def clean_segments(
+    segments: Segments, hygiene: SegmentHygiene | None = None, duration_s: float | None = None
+) -> Segments:
+    """Sorted, clipped, merged (short gaps filled) and filtered (short speech dropped)."""
+    hygiene = hygiene or SegmentHygiene()
+    spans = sorted((float(s), float(e)) for s, e in segments)
+    if hygiene.clip:
+        upper = np.inf if duration_s is None else float(duration_s)
+        spans = [(max(0.0, s), min(upper, e)) for s, e in spans]
+    merged: Segments = []
+    for start, end in spans:
+        if end <= start:
+            continue
+        if merged and start - merged[-1][1] < hygiene.min_gap_s:
+            merged[-1] = (merged[-1][0], max(merged[-1][1], end))
+        else:
+            merged.append((start, end))
+    return [(s, e) for s, e in merged if e - s >= hygiene.min_speech_s]
+
+
+# --- the sources -----------------------------------------------------------------------
+
+
+def _nova_files(speaker: Speaker, scheme: str | None, annotator: str | None) -> list[Path]:
+    schemes = (scheme,) if scheme else DEFAULT_SCHEMES
+    for name in schemes:
+        files = sorted(speaker.annotations.get(name, []))
+        if annotator is not None:
+            files = [f for f in files if parse_annotation_filename(f)[2] == annotator]
+        if files:
+            return files
+    return []
+
+
+def _read_any_annotation(path: Path, scheme: str) -> Annotation:
+    if path.name.lower().endswith(".csv"):
+        return read_nova_csv(path, scheme=scheme)
+    return read_annotation(path)
+
+
+def _annotation_speech(annotation: Annotation) -> Segments:
+    if annotation.type is SchemeType.DISCRETE and SPEECH_ITEM in annotation.items.values():
+        return annotation.segments([SPEECH_ITEM])
+    return annotation.segments()
+
+
+def _nova_source(session: Session, scheme: str | None, annotator: str | None):
+    files = [_nova_files(s, scheme, annotator) for s in session.speakers]
+    if not all(files):
+        return None
+    chosen = [f[0] for f in files]  # sorted: the same annotator name wins on both sides
+    annotations = [
+        _read_any_annotation(p, scheme or parse_annotation_filename(p)[0]) for p in chosen
+    ]
+    names = {parse_annotation_filename(p)[2] or "-" for p in chosen}
+    label = f"nova:{annotations[0].scheme}:{'+'.join(sorted(names))}"
+    notes = [w for a in annotations for w in a.warnings]
+    return tuple(_annotation_speech(a) for a in annotations), label, notes
+
+
+def _transcript_source(session: Session):
+    if not all(s.transcript for s in session.speakers):
+        return None
+    return (
+        tuple(read_transcript(s.transcript).segments() for s in session.speakers),
+        "transcript",
+        [],
+    )
+
+
+def _vadtxt_source(session: Session):
+    if not all(s.vad_txt for s in session.speakers):
+        return None
+    return tuple(speech_segments(s.vad_txt) for s in session.speakers), "vadtxt", []
+
+
+def _vad_source(session: Session, settings: VadSettings):
+    if not all(s.audio for s in session.speakers):
+        return None
+    activity = [detect_speech(s.audio, settings) for s in session.speakers]
+    flags = [a.flags for a in activity]
+    notes = []
+    if settings.crosstalk_margin_db is not None:
+        flags, dropped = crosstalk_guard(activity[0], activity[1], settings.crosstalk_margin_db)
+        notes.append(f"cross-talk guard dropped {dropped[0]} A and {dropped[1]} B frames")
+    hop = activity[0].hop_s
+    segments = tuple(flags_to_segments(f, hop) for f in flags)
+    return segments, f"vad:{settings.backend}", notes
+
+
+def available_sources(
+    session: Session, scheme: str | None = None, annotator: str | None = None
+) -> list[str]:
+    """The VA sources both speakers of ``session`` have, in ``auto`` order (no file read)."""
+    have = {
+        "nova": all(_nova_files(s, scheme, annotator) for s in session.speakers),
+        "transcript": all(s.transcript for s in session.speakers),
+        "vadtxt": all(s.vad_txt for s in session.speakers),
+        "vad": all(s.audio for s in session.speakers),
+    }
+    return [name for name in SOURCES if have[name]]
+
+
+def session_va(
+    session: Session,
+    source: str = "auto",
+    scheme: str | None = None,
+    annotator: str | None = None,
+    hygiene: SegmentHygiene | None = None,
+    vad: VadSettings | None = None,
+    duration_s: float | None = None,
+) -> SessionVA:
+    """Speech segments of both speakers from ``source`` ("auto" = first available).
+
+    ``duration_s`` (default: the shorter speaker audio, if any) bounds the clipping.
+    """
+    if source != "auto" and source not in SOURCES:
+        raise ValueError(
+            f"unknown VA source {source!r}; choose auto or one of {', '.join(SOURCES)}"
+        )
+    duration = duration_s if duration_s is not None else session_duration(session)
+    readers = {
+        "nova": lambda: _nova_source(session, scheme, annotator),
+        "transcript": lambda: _transcript_source(session),
+        "vadtxt": lambda: _vadtxt_source(session),
+        "vad": lambda: _vad_source(session, vad or VadSettings()),
+    }
+    for name in SOURCES if source == "auto" else (source,):
+        found = readers[name]()
+        if found is not None:
+            raw, label, notes = found
+            cleaned = tuple(clean_segments(track, hygiene, duration) for track in raw)
+            return SessionVA(cleaned, label, duration, list(notes))
+    wanted = "any VA source" if source == "auto" else f"VA source {source!r}"
+    raise VASourceError(
+        f"{session.id}: {wanted} is not available for both speakers "
+        f"(available: {', '.join(available_sources(session, scheme, annotator)) or 'none'})"
+    )
+
+
+def session_duration(session: Session) -> float | None:
+    """The shorter of the two speakers' audio durations, None without audio."""
+    durations = []
+    for speaker in session.speakers:
+        if speaker.audio is not None:
+            info = audio_info(speaker.audio)
+            durations.append(info.frames / info.samplerate)
+    return min(durations) if len(durations) == 2 else None
+
+
+# --- audio VAD ---------------------------------------------------------------------------
+
+
+@dataclass
+class FrameActivity:
+    """A VAD's per-frame decisions and frame energies (dBFS) for one channel."""
+
+    flags: np.ndarray  # bool (n_frames,)
+    energy_db: np.ndarray  # float32 (n_frames,)
+    hop_s: float
+
+
+def detect_speech(path: str | os.PathLike, settings: VadSettings | None = None) -> FrameActivity:
+    """Run the chosen VAD over a file, streaming; memory is bounded by the block size."""
+    settings = settings or VadSettings()
+    if settings.backend not in VAD_BACKENDS:
+        raise ValueError(
+            f"unknown VAD {settings.backend!r}; choose one of {', '.join(VAD_BACKENDS)}"
+        )
+    frame = VAD_SAMPLE_RATE * settings.frame_ms // 1000
+    flags, energies = [], []
+    classify = _webrtc_classifier(settings) if settings.backend == "webrtc" else None
+    carry = np.zeros(0, dtype=np.float32)
+    kept = []
+    for block in iter_audio_blocks(path, VAD_SAMPLE_RATE):
+        samples = np.concatenate([carry, block])
+        usable = len(samples) // frame * frame
+        frames = samples[:usable].reshape(-1, frame)
+        carry = samples[usable:]
+        energies.append(_frame_energy_db(frames))
+        if classify is not None:
+            flags.append(np.array([classify(f) for f in frames], dtype=bool))
+        else:
+            kept.append(samples[:usable])
+    energy = np.concatenate(energies) if energies else np.zeros(0, np.float32)
+    if classify is None:
+        audio = np.concatenate(kept) if kept else np.zeros(0, np.float32)
+        decided = _silero_flags(audio, frame, settings)
+    else:
+        decided = np.concatenate(flags) if flags else np.zeros(0, bool)
+    return FrameActivity(decided, energy, settings.frame_ms / 1000)
+
+
+def _frame_energy_db(frames: np.ndarray) -> np.ndarray:
+    power = np.mean(np.square(frames, dtype=np.float64), axis=1)
+    return (10 * np.log10(np.maximum(power, 1e-12))).astype(np.float32)
+
+
+def _webrtc_classifier(settings: VadSettings):
+    import webrtcvad
+
+    vad = webrtcvad.Vad(settings.mode)
+
+    def classify(frame: np.ndarray) -> bool:
+        pcm = (np.clip(frame, -1.0, 1.0) * 32767).astype("<i2").tobytes()
+        return vad.is_speech(pcm, VAD_SAMPLE_RATE)
+
+    return classify
+
+
+def _silero_flags(audio: np.ndarray, frame: int, settings: VadSettings) -> np.ndarray:
+    try:
+        import torch
+        from silero_vad import get_speech_timestamps, load_silero_vad
+    except ImportError:
+        raise VASourceError(
+            "the silero VAD needs the optional extra: pip install 'mmvap[silero]'"
+        ) from None
+    model = load_silero_vad()
+    stamps = get_speech_timestamps(
+        torch.from_numpy(audio), model, sampling_rate=VAD_SAMPLE_RATE, threshold=settings.threshold
+    )
+    flags = np.zeros(len(audio) // frame, dtype=bool)
+    for stamp in stamps:
+        flags[stamp["start"] // frame : -(-stamp["end"] // frame)] = True
+    return flags
+
+
+def crosstalk_guard(
+    a: FrameActivity, b: FrameActivity, margin_db: float
+) -> tuple[list[np.ndarray], tuple[int, int]]:
+    """Drop frames where both channels are active and one is ``margin_db`` quieter.
+
+    Returns the guarded flags of A and B and how many frames each lost.
+    """
+    n = min(len(a.flags), len(b.flags))
+    fa, fb = a.flags[:n].copy(), b.flags[:n].copy()
+    both = fa & fb
+    diff = a.energy_db[:n] - b.energy_db[:n]
+    leak_a, leak_b = both & (diff < -margin_db), both & (diff > margin_db)
+    fa[leak_a], fb[leak_b] = False, False
+    return [fa, fb], (int(leak_a.sum()), int(leak_b.sum()))
+
+
+def flags_to_segments(flags: np.ndarray, hop_s: float) -> Segments:
+    """Runs of True frames as (start_s, end_s) segments."""
+    padded = np.concatenate([[False], np.asarray(flags, dtype=bool), [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return [(float(s * hop_s), float(e * hop_s)) for s, e in zip(edges[::2], edges[1::2])]
