@@ -142,7 +142,7 @@ def with_fake_fairseq(save):
             del sys.modules[name]
 
 
-def save_fairseq_checkpoint(path, model_state: dict, payload_target: str) -> None:
+def save_fairseq_checkpoint(path, model_state: dict, payload_target: str, zipfile: bool = True) -> None:
     def save(config_class, payload_class):
         torch.save({
             "args": argparse.Namespace(arch="av_hubert", layers=2),
@@ -150,7 +150,7 @@ def save_fairseq_checkpoint(path, model_state: dict, payload_target: str) -> Non
             "model": model_state,
             "extra_state": {"epoch": 4, "payload": payload_class(payload_target)},
             "optimizer_history": [{"criterion_name": "AVHubertCriterion"}],
-        }, path)
+        }, path, _use_new_zipfile_serialization=zipfile)
 
     with_fake_fairseq(save)
 
@@ -177,10 +177,11 @@ def mouths() -> torch.Tensor:
     return torch.randn(2, FRAMES, 88, 88, generator=torch.Generator().manual_seed(3))
 
 
-def test_restricted_unpickler_skips_config_objects_and_never_runs_code(tmp_path, state):
+@pytest.mark.parametrize("zipfile", [True, False], ids=["zip", "legacy"])
+def test_restricted_unpickler_skips_config_objects_and_never_runs_code(tmp_path, state, zipfile):
     target = tmp_path / "created_by_unpickling"
     path = tmp_path / "avhubert.pt"
-    save_fairseq_checkpoint(path, pretraining_layout(state), str(target))
+    save_fairseq_checkpoint(path, pretraining_layout(state), str(target), zipfile)
     checkpoint = load_checkpoint(path)
     assert not target.exists()
     assert isinstance(checkpoint["cfg"], SkippedObject)
@@ -255,16 +256,18 @@ def test_causal_mode_refuses_batch_statistics():
         AVHubertVisualEncoder(DIMS, causal=True, frozen_batchnorm=False)
 
 
-def test_mouth_rois_crop_and_normalise():
+def test_mouth_rois_crop_the_lower_centre_and_normalise():
     faces = torch.full((1, 2, 112, 112), 0.421 * 255)
-    faces[0, 0, 20, 12] = 255.0  # top-left corner of the mouth window
-    faces[0, 0, 19, 11] = 0.0  # just outside it
+    faces[0, 0, 70:87, 48:65] = 255.0  # a bright patch around the mouth position (0.70, 0.50)
+    faces[0, 1, :40] = 0.0  # eyes and forehead: outside the mouth region
     mouths = mouth_rois(faces)
     assert mouths.shape == (1, 2, 88, 88)
-    assert mouths[0, 0, 0, 0] == pytest.approx((1 - 0.421) / 0.165)
-    assert mouths[0, 0, 1:, 1:].abs().max() < 1e-5 and mouths[0, 1].abs().max() < 1e-5
-    with pytest.raises(ValueError, match="112x112"):
-        mouth_rois(torch.zeros(1, 2, 96, 96))
+    assert mouths[0, 0, 44, 44] == pytest.approx((1 - 0.421) / 0.165, abs=1e-4)
+    assert mouths[0, 0, :10].abs().max() < 1e-4 and mouths[0, 0, :, :10].abs().max() < 1e-4
+    assert mouths[0, 1].abs().max() < 1e-4
+    assert mouth_rois(faces, roi=(0.5, 0.5, 1.0)).shape == (1, 2, 88, 88)
+    with pytest.raises(ValueError, match="does not fit"):
+        mouth_rois(faces, roi=(0.9, 0.5, 0.5))
 
 
 def test_real_sizes_match_published_parameter_counts():

@@ -107,6 +107,14 @@ def test_layout_c_and_mixed_tree_merge_the_same_session(tmp_path):
     assert sessions["noxi/084"].language == "de"
 
 
+def test_root_may_be_one_session_folder(tmp_path):
+    folder = layout_a_session(tmp_path, "002_2016-03-17_Paris", 2)
+    write_metadata(tmp_path, {2: "Italian"})
+    (session,) = discover("noxi", folder)
+    assert session.id == "noxi/002" and session.has_media
+    assert session.language == "it"  # the sheet beside the session folder is used
+
+
 def test_session_numbering_and_sites():
     assert corpus_of_number(84) == "noxi" and corpus_of_number(85) == "noxij"
     assert corpus_of_number(151) is None

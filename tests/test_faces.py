@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from test_video import expected_sources, write_gray_video
 
 from vapdata.faces import (
+    DETECTORS,
     MISSING_VALUE,
     DetectorError,
     FaceDetector,
@@ -155,11 +158,11 @@ def test_look_ahead_is_bounded():
 def test_detector_maps_boxes_back_to_the_full_frame():
     frame = np.full((1080, 1920), 50, np.uint8)
     frame[300:600, 900:1200] = 255  # a 300 px "face"
-    detector = BrightSquareDetector(long_side=320)
+    detector = BrightSquareDetector(long_side=320, track_face_px=60)
     truth = np.array([900, 300, 1200, 600])
-    assert detector.detect(frame)[0, :4] == pytest.approx(truth, abs=7)  # whole frame, /6
-    near = np.array([880.0, 310.0, 1170.0, 600.0])  # last box of the track
-    assert detector.detect(frame, near=near)[0, :4] == pytest.approx(truth, abs=4)
+    assert detector.detect(frame)[0, :4] == pytest.approx(truth, abs=7)  # whole frame, 1/6
+    near = np.array([880.0, 310.0, 1170.0, 600.0])  # last box of the track: 1/5 in a crop
+    assert detector.detect(frame, near=near)[0, :4] == pytest.approx(truth, abs=6)
     far = np.array([100.0, 100.0, 400.0, 400.0])  # nothing there: falls back to the frame
     assert detector.detect(frame, near=far)[0, :4] == pytest.approx(truth, abs=7)
 
@@ -199,6 +202,8 @@ def test_detector_errors_are_clear():
         make_detector(ScriptedDetector(), {"long_side": 100})
     with pytest.raises(ValueError, match="gray"):
         make_detector("haar").detect(np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(TypeError, match="for _, frame in timeline"):
+        list(iter_face_crops(enumerate(marked_frames(3)), detector=ScriptedDetector()))
 
 
 @pytest.mark.skipif(importlib.util.find_spec("mediapipe") is not None, reason="mediapipe installed")
@@ -207,11 +212,14 @@ def test_mediapipe_missing_says_how_to_install():
         make_detector("mediapipe")
 
 
-def test_registered_detector_by_name():
+def test_registered_detector_by_name(monkeypatch):
+    monkeypatch.setattr("vapdata.faces.detectors.DETECTORS", dict(DETECTORS))
     register_detector("scripted", ScriptedDetector)
     detector = make_detector("scripted", {"long_side": 200})
     assert isinstance(detector, ScriptedDetector) and detector.long_side == 200
     assert detector.describe()["name"] == "scripted"
+    haar = json.loads(json.dumps(make_detector("haar", {"min_neighbors": 4}).describe()))
+    assert haar["name"] == "haar" and haar["min_neighbors"] == 4
 
 
 # --- real faces (GRID) ---------------------------------------------------------------
@@ -270,3 +278,17 @@ def test_grid_face_hidden_is_masked(grid_dir):
     assert [f.index for f in out if not f.present] == list(hide)
     assert all((f.crop == MISSING_VALUE).all() for f in out if not f.present)
     assert all(f.crop.std() > 10 for f in out if f.present)
+
+
+def test_grid_face_hidden_in_a_30fps_video(grid_dir, tmp_path):
+    clip = grid_clips(grid_dir)[1]
+    frames = [f.copy() for _, f in iter_timeline_frames(clip)][:60]  # 60 frames, 2 s at 30 fps
+    hidden_sources = range(20, 44)
+    for index in hidden_sources:
+        frames[index][:] = MISSING_VALUE
+    times = [round(k * 1000 / 30) for k in range(60)]
+    stream = crop_video_faces(write_gray_video(tmp_path / "v30.mkv", frames, times))
+    faces = list(stream)
+    shown = expected_sources(times, 50)  # which source frame each 25 fps frame shows
+    assert len(faces) == 50 and stream.timeline.stats.dropped == 10
+    assert [f.present for f in faces] == [k not in hidden_sources for k in shown]

@@ -7,10 +7,14 @@ import torch
 from peft.tuners.tuners_utils import BaseTunerLayer
 from torch import nn
 
+from vapmodel.backbones.base import Backbone
+from vapmodel.backbones.causal import CausalConv2d
 from vapmodel.backbones.talknet import TalkNet
 from vapmodel.lora import apply_lora, lora_target_names, merge_lora, trainable_report
 
-TALKNET_ATTENTION = [f"backbone.model.{name}.self_attn" for name in ("crossA2V", "crossV2A", "selfAV")]
+TALKNET_ATTENTION = [
+    f"backbone.model.{name}.self_attn" for name in ("crossA2V", "crossV2A", "selfAV")
+]
 
 
 class TinyVAP(nn.Module):
@@ -31,8 +35,10 @@ class TinyVAP(nn.Module):
 
 def inputs(frames: int = 6, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     gen = torch.Generator().manual_seed(seed)
-    return (torch.randn(1, 2, 4 * frames, 13, generator=gen) * 5,
-            torch.rand(1, 2, frames, 112, 112, generator=gen) * 255)
+    return (
+        torch.randn(1, 2, 4 * frames, 13, generator=gen) * 5,
+        torch.rand(1, 2, frames, 112, 112, generator=gen) * 255,
+    )
 
 
 def randomise_lora(model: nn.Module) -> None:
@@ -52,7 +58,9 @@ def test_targets_are_the_backbone_attention_modules(model):
     assert sorted(lora_target_names(model)) == TALKNET_ATTENTION
     apply_lora(model, report=False)
     wrapped = sorted(n for n, m in model.named_modules() if isinstance(m, BaseTunerLayer))
-    assert wrapped == sorted(TALKNET_ATTENTION + [f"{n}.base_layer.out_proj" for n in TALKNET_ATTENTION])
+    assert wrapped == sorted(
+        TALKNET_ATTENTION + [f"{n}.base_layer.out_proj" for n in TALKNET_ATTENTION]
+    )
     assert not isinstance(model.fusion.self_attn, BaseTunerLayer)
 
 
@@ -97,7 +105,9 @@ def test_one_step_trains_exactly_the_intended_parameters(model):
     randomise_lora(model)  # with lora_B = 0 the lora_A gradients would be 0
     model.train()
     trainable = {n for n, p in model.named_parameters() if p.requires_grad}
-    intended = {n for n, _ in model.named_parameters() if "lora_" in n or not n.startswith("backbone.")}
+    intended = {
+        n for n, _ in model.named_parameters() if "lora_" in n or not n.startswith("backbone.")
+    }
     assert trainable == intended
     assert any("lora_" in n for n in trainable) and "head.weight" in trainable
     before = {n: t.detach().clone() for n, t in model.state_dict(keep_vars=True).items()}
@@ -108,7 +118,9 @@ def test_one_step_trains_exactly_the_intended_parameters(model):
     optimiser.step()
 
     after = dict(model.state_dict(keep_vars=True))
-    change = {n: (after[n].detach().double() - before[n].double()).abs().max().item() for n in before}
+    change = {
+        n: (after[n].detach().double() - before[n].double()).abs().max().item() for n in before
+    }
     assert {n for n, c in change.items() if c > 1e-5} == intended
     # Frozen weights get no gradient; they move only by the float rounding of peft's
     # merge-before/unmerge-after each nn.MultiheadAttention call (about 1e-8).
@@ -128,8 +140,12 @@ def test_causality_survives_lora(model):
     future_features[:, 16:] += 3.0
     future_faces[:, 4:] = 255 - future_faces[:, 4:]
     with torch.no_grad():
-        torch.testing.assert_close(backbone(future_features, future_faces)[:, :4],
-                                   backbone(features, faces)[:, :4], atol=1e-6, rtol=0)
+        torch.testing.assert_close(
+            backbone(future_features, future_faces)[:, :4],
+            backbone(features, faces)[:, :4],
+            atol=1e-6,
+            rtol=0,
+        )
 
 
 def test_merge_gives_same_output_and_official_layout(model):
@@ -163,3 +179,54 @@ def test_report_lists_trainable_parameters_per_module(model, capsys):
 def test_model_without_backbone_is_rejected():
     with pytest.raises(ValueError, match="no Backbone"):
         apply_lora(nn.Linear(2, 2))
+
+
+class ConvBackbone(Backbone):
+    """A backbone whose LoRA target is a block of causal convs (time on axis 2, not the default)."""
+
+    lora_targets = (r"encoder",)
+    lora_r = 2
+    lora_alpha = 4
+    new_modules = ("proj",)
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.encoder = nn.Sequential(
+            CausalConv2d(1, 4, 3, padding=1, time_dim=2),
+            nn.ReLU(),
+            CausalConv2d(4, 4, 5, padding=2, time_dim=2),
+        )
+        self.proj = nn.Linear(4, 3)
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:  # (B, 1, T, F) -> (B, T, 3)
+        return self.proj(self.encoder(x).mean(dim=3).transpose(1, 2))
+
+
+def test_container_targets_and_causal_conv_adapters():
+    torch.manual_seed(0)
+    backbone = ConvBackbone()
+    apply_lora(backbone, report=False)
+    wrapped = sorted(n for n, m in backbone.named_modules() if isinstance(m, BaseTunerLayer))
+    assert wrapped == ["encoder.0", "encoder.2"]
+    trainable = {n for n, p in backbone.named_parameters() if p.requires_grad}
+    assert trainable == {
+        n for n, _ in backbone.named_parameters() if "lora_" in n or n.startswith("proj.")
+    }
+    randomise_lora(backbone)
+    x = torch.randn(1, 1, 10, 6)
+    future = x.clone()
+    future[:, :, 6:] += 5.0
+    with torch.no_grad():
+        y, y2 = backbone.encode(x), backbone.encode(future)
+    torch.testing.assert_close(y2[:, :6], y[:, :6], atol=1e-6, rtol=0)
+    assert (y2[:, 6:] - y[:, 6:]).abs().max() > 1e-3
+
+
+def test_target_patterns_match_prefixes_and_skip_nested_layers():
+    network = TalkNet.tiny()
+    with pytest.warns(UserWarning, match="'nothing' matches no module"):
+        names = lora_target_names(network, targets=(r"model\.selfAV", "nothing"))
+    # linear1/linear2 are Linear layers of the block; the attention's out_proj comes with it.
+    assert sorted(names) == ["model.selfAV.linear1", "model.selfAV.linear2", "model.selfAV.self_attn"]
+    with pytest.raises(ValueError, match="matches the LoRA targets"):
+        lora_target_names(network, targets=("nothing",))

@@ -183,3 +183,21 @@ def test_silero_without_extra_says_how_to_install(tmp_path):
 
     with pytest.raises(VASourceError, match=r"mmvap\[silero\]"):
         detect_speech(tmp_path / "a.wav", VadSettings(backend="silero"))
+
+
+def test_nova_prefers_an_annotator_both_speakers_have(tmp_path):
+    from trees import voiceactivity
+
+    from vapdata.annotations.nova import write_annotation
+
+    folder = layout_a_session(tmp_path, "001_2016-03-17_Paris", 1)
+    shifted = [(s + 0.05, e + 0.05) for s, e in segments_for(1)[0]]
+    write_annotation(
+        folder / "voiceactivity.expert.ann.annotation", voiceactivity(shifted, "expert", "ann")
+    )
+    (session,) = discover("noxi", tmp_path)
+    va = session_va(session)  # "ann" exists for the expert only: "gold" is common
+    assert va.source == "nova:voiceactivity:gold"
+    approx_tracks(va.segments, segments_for(1))
+    with pytest.raises(VASourceError):
+        session_va(session, source="nova", annotator="ann")  # the novice has no "ann" annotation

@@ -14,21 +14,26 @@ from vapdata.media.video import VideoError, iter_timeline_frames, probe_video
 MS = Fraction(1, 1000)
 
 
-def write_level_video(path: Path, times_ms: list[int], size: tuple[int, int] = (48, 32)) -> Path:
-    """Write a lossless gray MKV whose frame k is filled with level k at time times_ms[k]."""
-    width, height = size
+def write_gray_video(path: Path, frames: list[np.ndarray], times_ms: list[int]) -> Path:
+    """Write gray frames losslessly (FFV1 in MKV) at the given presentation times."""
+    height, width = frames[0].shape
     with av.open(str(path), "w") as container:
         stream = container.add_stream("ffv1", rate=30)
         stream.width, stream.height, stream.pix_fmt = width, height, "gray"
         stream.time_base = MS
-        for level, pts in enumerate(times_ms):
-            frame = av.VideoFrame.from_ndarray(
-                np.full((height, width), level, np.uint8), format="gray"
-            )
+        for array, pts in zip(frames, times_ms, strict=True):
+            frame = av.VideoFrame.from_ndarray(array, format="gray")
             frame.pts, frame.time_base = pts, MS
             container.mux(stream.encode(frame))
         container.mux(stream.encode())
     return path
+
+
+def write_level_video(path: Path, times_ms: list[int], size: tuple[int, int] = (48, 32)) -> Path:
+    """A video whose frame k is filled with level k (its number) and shown at times_ms[k]."""
+    width, height = size
+    frames = [np.full((height, width), level, np.uint8) for level in range(len(times_ms))]
+    return write_gray_video(path, frames, times_ms)
 
 
 def expected_sources(times_ms: list[int], n_out: int, fps: int = 25) -> list[int]:
@@ -133,6 +138,17 @@ def test_rgb_output(tmp_path):
 def test_unreadable_files_raise_video_error(tmp_path):
     with pytest.raises(VideoError, match="missing.mp4"):
         probe_video(tmp_path / "missing.mp4")
+    audio_only = tmp_path / "audio.wav"
+    with av.open(str(audio_only), "w") as container:
+        stream = container.add_stream("pcm_s16le", rate=16000, layout="mono")
+        frame = av.AudioFrame.from_ndarray(
+            np.zeros((1, 1600), np.int16), format="s16", layout="mono"
+        )
+        frame.sample_rate = 16000
+        container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+    with pytest.raises(VideoError, match="no video stream"):
+        probe_video(audio_only)
     junk = tmp_path / "junk.mp4"
     junk.write_bytes(b"not a video" * 100)
     with pytest.raises(VideoError, match="junk.mp4"):

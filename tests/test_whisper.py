@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from transformers import WhisperConfig, WhisperFeatureExtractor, WhisperForConditionalGeneration
 from transformers.models.whisper.modeling_whisper import WhisperEncoder as HFWhisperEncoder
 
+from vapmodel.backbones.causal import set_causal
 from vapmodel.backbones.checkpoints import CheckpointError
 from vapmodel.backbones.whisper import (
     WHISPER_SIZES,
@@ -269,8 +270,7 @@ def test_causal_encoder_ignores_future_mel(mel):
         # output i sees mel frames <= 2i + 1: outputs 0..19 must not move
         torch.testing.assert_close(first[:, :20], second[:, :20], atol=1e-6, rtol=0)
         assert not torch.allclose(first[:, 20:], second[:, 20:])
-        encoder.causal = False
-        encoder.conv1.causal = False
+        set_causal(encoder, False)
         assert not torch.allclose(encoder(mel)[:, :20], encoder(changed)[:, :20])
 
 

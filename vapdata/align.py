@@ -3,7 +3,8 @@
 Every stream (both speakers' audio and video) starts at t = 0 and the session is cut to
 the shortest one, in whole video frames, so audio samples = 640 x frames by construction.
 The audio-video offset of each speaker is estimated by cross-correlating mouth-region
-motion in the face crops with the audio energy of the same speaker; it is reported, and
+activity (opening and closing) in the face crops with the audio energy of the same
+speaker; it is reported, and
 applied to the video only when asked (:func:`shift_frames`).
 """
 
@@ -83,19 +84,24 @@ def common_timeline(
 # --- per-frame features for the offset -------------------------------------------------
 
 
-def mouth_motion(crops: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """(F,) mean absolute change of the mouth region between frames; NaN without a face."""
+def mouth_activity(crops: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """(F,) how open the mouth looks: mouth-region darkness relative to the crop; NaN without a face.
+
+    An open mouth shows a dark cavity, so the mean of the whole crop minus the mean of
+    the mouth region rises and falls with speech; subtracting the crop mean removes
+    lighting changes. (Frame-difference motion of the same region was tried first and
+    located the offset less accurately on the synthetic corpus: it peaks at both the
+    opening and the closing of the mouth.)
+    """
     crops = np.asarray(crops)
     size_y, size_x = crops.shape[1:3]
     rows = slice(int(MOUTH_ROWS[0] * size_y), int(MOUTH_ROWS[1] * size_y))
     cols = slice(int(MOUTH_COLS[0] * size_x), int(MOUTH_COLS[1] * size_x))
-    mouth = crops[:, rows, cols].astype(np.float32)
-    motion = np.full(len(crops), np.nan, np.float32)
-    if len(crops) > 1:
-        motion[1:] = np.abs(np.diff(mouth, axis=0)).mean(axis=(1, 2))
-        both = np.asarray(present[1:], bool) & np.asarray(present[:-1], bool)
-        motion[1:][~both] = np.nan
-    return motion
+    whole = crops.reshape(len(crops), -1).mean(axis=1, dtype=np.float64)
+    mouth = crops[:, rows, cols].reshape(len(crops), -1).mean(axis=1, dtype=np.float64)
+    activity = (whole - mouth).astype(np.float32)
+    activity[~np.asarray(present, bool)] = np.nan
+    return activity
 
 
 def audio_energy(audio: np.ndarray, frame_hz: int = FRAME_HZ) -> np.ndarray:
@@ -128,20 +134,20 @@ class OffsetEstimate:
 
 
 def estimate_av_offset(
-    motion: np.ndarray,
+    activity: np.ndarray,
     energy: np.ndarray,
     frame_hz: int = FRAME_HZ,
     max_lag_s: float = MAX_LAG_S,
     min_frames: int = MIN_OFFSET_FRAMES,
 ) -> OffsetEstimate:
-    """Lag of mouth motion behind audio energy by normalised cross-correlation.
+    """Lag of mouth activity behind audio energy by normalised cross-correlation.
 
     The lag with the highest correlation over ±``max_lag_s`` (refined to sub-frame
     precision by a parabola through the peak) is the offset. Frames without a face
-    (NaN motion) are left out. Too few frames or a weak peak give ``reliable=False``.
+    (NaN activity) are left out. Too few frames or a weak peak give ``reliable=False``.
     """
-    n = min(len(motion), len(energy))
-    motion = np.asarray(motion[:n], np.float64)
+    n = min(len(activity), len(energy))
+    motion = np.asarray(activity[:n], np.float64)
     energy = np.asarray(energy[:n], np.float64)
     valid = ~np.isnan(motion) & ~np.isnan(energy)
     max_lag = int(round(max_lag_s * frame_hz))

@@ -37,7 +37,7 @@ from vapdata.align import (
     audio_energy,
     common_timeline,
     estimate_av_offset,
-    mouth_motion,
+    mouth_activity,
 )
 from vapdata.annotations._files import atomic_write_bytes
 from vapdata.index import (
@@ -248,6 +248,12 @@ class RollingBuffer:
             out = np.concatenate([out, pad])
         return out
 
+    def drain(self) -> None:
+        """Consume the rest of the stream without keeping it (so its statistics are final)."""
+        for _ in self._blocks:
+            pass
+        self.exhausted = True
+
     def _held(self) -> np.ndarray:
         parts = ([self._data] if self._data is not None else []) + self._parts
         if not parts:
@@ -356,12 +362,14 @@ def build_session(
         for span in bar:
             chunk = _read_chunk(session, span, audio, faces, va_frames, segments, static)
             writer.write(encode_sample(chunk, config.codec))
+        for buffer, _ in audio:
+            buffer.drain()  # read to the end so the level statistics cover the whole file
+        face_stats = [f.stats() for f in faces]
+        audio_stats = [stats() for _, stats in audio]
         shards = writer.commit()
     except BaseException:
         writer.abort()
         raise
-    face_stats = [f.stats() for f in faces]
-    audio_stats = [stats() for _, stats in audio]
     warnings = timeline.warnings + _face_warnings(face_stats, config) + _audio_warnings(audio_stats)
     entry = IndexEntry(
         id=session.id,
@@ -420,7 +428,7 @@ def _probe_offsets(
     for (samples, _), face in zip(audio, faces):
         crops, present = face.take(0, end)
         energy = audio_energy(samples.take(0, end * per_frame))
-        estimates.append(estimate_av_offset(mouth_motion(crops, present), energy))
+        estimates.append(estimate_av_offset(mouth_activity(crops, present), energy))
     return estimates
 
 

@@ -354,10 +354,18 @@ def decode_faces(data: bytes) -> np.ndarray:
     import av
 
     with av.open(io.BytesIO(data)) as container:
-        frames = [f.to_ndarray(format="gray") for f in container.decode(video=0)]
+        frames = [_luma(f) for f in container.decode(video=0)]
     if not frames:
         return np.zeros((0, CROP_SIZE, CROP_SIZE), np.uint8)
     return np.stack(frames)
+
+
+def _luma(frame) -> np.ndarray:
+    """The stored grey values: the Y plane as is (the H.264 decoder hands gray streams
+    out as yuv420p, and a conversion to "gray" would stretch limited to full range)."""
+    plane = frame.planes[0]
+    rows = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)
+    return rows[:, : frame.width].copy()
 
 
 def _npy_bytes(array: np.ndarray) -> bytes:

@@ -149,7 +149,20 @@ def _read_any_annotation(path: Path, scheme: str) -> Annotation:
     return read_annotation(path)
 
 
+def _same_annotator(files: list[list[Path]]) -> list[Path]:
+    """Per speaker, the file of the first annotator (by name) both speakers have, if any."""
+    names = [{parse_annotation_filename(p)[2]: p for p in reversed(f)} for f in files]
+    common = sorted(set(names[0]) & set(names[1]), key=str)
+    if common:
+        return [n[common[0]] for n in names]
+    return [f[0] for f in files]
+
+
 def _annotation_speech(annotation: Annotation) -> Segments:
+    if annotation.type is SchemeType.CONTINUOUS:
+        raise VASourceError(
+            f"scheme {annotation.scheme!r} is continuous; VA needs a DISCRETE or FREE scheme"
+        )
     if annotation.type is SchemeType.DISCRETE and SPEECH_ITEM in annotation.items.values():
         return annotation.segments([SPEECH_ITEM])
     return annotation.segments()
@@ -159,7 +172,7 @@ def _nova_source(session: Session, scheme: str | None, annotator: str | None):
     files = [_nova_files(s, scheme, annotator) for s in session.speakers]
     if not all(files):
         return None
-    chosen = [f[0] for f in files]  # sorted: the same annotator name wins on both sides
+    chosen = _same_annotator(files)
     annotations = [
         _read_any_annotation(p, scheme or parse_annotation_filename(p)[0]) for p in chosen
     ]

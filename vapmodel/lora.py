@@ -1,11 +1,17 @@
 """LoRA adaptation of the pretrained backbones inside a model, with peft.
 
-:func:`apply_lora` finds every :class:`~vapmodel.backbones.base.Backbone` in a model,
-wraps the modules its ``lora_targets`` name (regular expressions matched in full against
-module names relative to the backbone) with peft LoRA layers of the backbone's rank and
-alpha (or the given overrides), freezes the rest of each backbone, and leaves every layer
-outside the backbones as trainable as it was (peft alone would freeze them too, the defect
-of the MM-VAP reference release). :func:`merge_lora` folds the adapters back into plain
+:func:`apply_lora` finds every :class:`~vapmodel.backbones.base.Backbone` in a model and
+wraps what its ``lora_targets`` name with peft LoRA layers of the backbone's rank and
+alpha (or the given overrides). A target is a regular expression matched at the start of
+module names relative to the backbone (``re.match``: "resnet.layer3" matches that block
+and everything in it); a matched Linear, Conv1d/2d/3d, Embedding or
+``nn.MultiheadAttention`` is adapted itself, any other matched module (a block, a
+Sequential) through all such layers inside it, and a layer inside an adapted one (the
+``out_proj`` of an attention) is never adapted separately. The rest of each backbone is frozen except
+the modules it lists in ``new_modules`` (layers added around pretrained parts, trainable by
+design); every layer outside the backbones keeps its ``requires_grad`` (peft alone would
+freeze them too, the defect of the MM-VAP reference release). LoRA convolutions added to a
+causal convolution (:mod:`vapmodel.backbones.causal`) are causal like it. :func:`merge_lora` folds the adapters back into plain
 weights; :func:`trainable_report` tabulates trainable parameters per module.
 
 For ``nn.MultiheadAttention`` target the whole module (peft >= 0.22 adapts its in- and
@@ -16,6 +22,7 @@ out-projections by merging them around each call; it applies no LoRA dropout the
 from __future__ import annotations
 
 import re
+import warnings
 from collections import OrderedDict
 
 from peft import LoraConfig, inject_adapter_in_model
@@ -23,6 +30,10 @@ from peft.tuners.tuners_utils import BaseTunerLayer
 from torch import nn
 
 from vapmodel.backbones.base import Backbone
+from vapmodel.backbones.causal import CausalConvMixin
+
+# The layer types peft's LoRA can wrap.
+ADAPTABLE = (nn.Linear, nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.Embedding, nn.MultiheadAttention)
 
 __all__ = ["apply_lora", "find_backbones", "lora_target_names", "merge_lora", "trainable_report"]
 
@@ -48,14 +59,19 @@ def lora_target_names(
         patterns = targets if targets is not None else backbone.lora_targets
         if not patterns:
             raise ValueError(f"backbone {type(backbone).__name__} ({prefix or 'root'}) names no LoRA targets")
-        matched = [
-            name for name, _ in backbone.named_modules()
-            if name and any(re.fullmatch(pattern, name) for pattern in patterns)
-        ]
-        if not matched:
+        matched = {
+            pattern: [name for name, _ in backbone.named_modules() if name and re.match(pattern, name)]
+            for pattern in patterns
+        }
+        if not any(matched.values()):
             raise ValueError(f"no module of {type(backbone).__name__} matches the LoRA targets {patterns}")
-        for name in matched:
-            names[_join(prefix, name)] = (prefix, backbone)
+        for pattern in (pattern for pattern, found in matched.items() if not found):
+            warnings.warn(f"LoRA target {pattern!r} matches no module of {type(backbone).__name__}", stacklevel=2)
+        layers = {layer for found in matched.values() for name in found
+                  for layer in _adaptable_layers(backbone.get_submodule(name), name)}
+        for layer in sorted(layers):
+            if not any(_is_under(layer, other) for other in layers if other != layer):
+                names[_join(prefix, layer)] = (prefix, backbone)
     return names
 
 
@@ -71,8 +87,9 @@ def apply_lora(
     """Add LoRA adapters to every backbone of ``model`` in place and return ``model``.
 
     ``r``/``alpha`` default to each backbone's ``lora_r``/``lora_alpha`` (paper: TalkNet
-    16/16, Whisper-Flamingo 32/64). Backbone weights are frozen except the adapters;
-    parameters outside backbones keep their ``requires_grad``. Prints
+    16/16, Whisper-Flamingo 32/64). Backbone weights are frozen except the adapters and
+    the backbone's ``new_modules``; parameters outside backbones keep their
+    ``requires_grad``. Prints
     :func:`trainable_report` unless ``report=False``.
     """
     names = lora_target_names(model, targets)
@@ -93,9 +110,13 @@ def apply_lora(
         alpha_pattern={re.escape(name): value for name, value in alphas.items()},
     )
     inject_adapter_in_model(config, model)
+    _make_adapters_causal(model)
     for name, parameter in model.named_parameters():
         if name in outside:
             parameter.requires_grad_(outside[name])
+    for prefix, backbone in find_backbones(model).items():
+        for new in getattr(backbone, "new_modules", ()):
+            model.get_submodule(_join(prefix, new)).requires_grad_(True)
     if report:
         print(trainable_report(model))
     return model
@@ -142,6 +163,30 @@ def trainable_report(model: nn.Module, depth: int = 2) -> str:
     lines.append(f"{'all':<{width}}  {trainable:>12,}  {total:>12,}  "
                  f"({100.0 * trainable / max(total, 1):.2f}% trainable, {lora:,} in LoRA adapters)")
     return "\n".join(lines)
+
+
+def _adaptable_layers(module: nn.Module, name: str) -> list[str]:
+    """``name`` itself if peft can wrap the module, else the wrappable layers inside it."""
+    if isinstance(module, ADAPTABLE):
+        return [name]
+    layers: list[str] = []
+    for child_name, child in module.named_children():
+        layers += _adaptable_layers(child, f"{name}.{child_name}")
+    return layers
+
+
+def _make_adapters_causal(model: nn.Module) -> None:
+    """Give the LoRA convolutions of causal convolutions the same causal padding.
+
+    peft builds ``lora_A``/``lora_B`` with ``type(base_layer)`` and default arguments, so
+    their ``causal`` flag and time axis must be copied from the layer they adapt.
+    """
+    for module in model.modules():
+        if isinstance(module, BaseTunerLayer) and isinstance(module.get_base_layer(), CausalConvMixin):
+            base = module.get_base_layer()
+            for adapters in (module.lora_A, module.lora_B):
+                for conv in adapters.values():
+                    conv.causal, conv.time_dim = base.causal, base.time_dim
 
 
 def _join(prefix: str, name: str) -> str:

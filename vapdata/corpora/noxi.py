@@ -77,7 +77,8 @@ def discover_noxi(root: str | os.PathLike, corpus: str = "noxi") -> list[Session
     """All ``corpus`` ("noxi" or "noxij") sessions under ``root``, sorted by id."""
     root = Path(root)
     found = [f for f in _session_folders(root) if f.corpus == corpus]
-    languages, table_notes = load_language_tables(root)
+    single = len(found) == 1 and found[0].folder == root.resolve()
+    languages, table_notes = load_language_tables(root.parent if single else root)
     by_id: dict[str, list[_Found]] = {}
     for item in found:
         by_id.setdefault(item.id, []).append(item)
@@ -97,6 +98,9 @@ def discover_noxi(root: str | os.PathLike, corpus: str = "noxi") -> list[Session
 
 
 def _session_folders(root: Path) -> list[_Found]:
+    itself = _recognise(root.resolve())
+    if itself is not None:  # --root points at one session folder
+        return [itself]
     found: list[_Found] = []
     for folder, dirs, _ in os.walk(root):
         here = Path(folder)

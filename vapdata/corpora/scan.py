@@ -162,14 +162,14 @@ def scan(
 
 def format_table(report: ScanReport) -> str:
     """The inventory as a fixed-width text table plus a summary line."""
-    header = ("session", "folder", "layout", "lang", "hours", "A/V exp", "A/V nov", "VA", "status")
+    header = ("session", "folder", "layout", "lang", "duration", "A/V exp", "A/V nov", "VA", "status")  # fmt: skip
     rows = [header]
     for s in report.sessions:
         av = [_av(s.streams[role]) for role in s.streams]
         status = "ok" if s.usable else "UNUSABLE: " + "; ".join(s.problems)
         if s.usable and s.missing:
             status = "ok (missing " + ", ".join(s.missing) + ")"
-        hours = f"{s.duration_s / 3600:.2f}" if s.duration_s else "-"
+        hours = _clock(s.duration_s)
         rows.append(
             (s.id, s.original_name, s.layout, s.language or "?", hours, *av,
              (s.va_sources or ["-"])[0], status)
@@ -190,6 +190,14 @@ def format_table(report: ScanReport) -> str:
             f"{len(report.not_found)} publicly listed sessions not found under {report.root}"
         )
     return "\n".join(lines)
+
+
+def _clock(seconds: float | None) -> str:
+    """H:MM:SS, or "-" when unknown."""
+    if seconds is None:
+        return "-"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    return f"{minutes // 60}:{minutes % 60:02d}:{secs:02d}"
 
 
 def _av(streams: dict) -> str:

@@ -39,7 +39,7 @@ class FaceDetector(ABC):
     name = "custom"
 
     def __init__(
-        self, long_side: int = 320, search_scale: float = 2.5, track_face_px: int = 80
+        self, long_side: int = 320, search_scale: float = 2.0, track_face_px: int = 48
     ) -> None:
         if long_side < 32 or track_face_px < 24:
             raise DetectorError(
@@ -121,8 +121,8 @@ class HaarDetector(FaceDetector):
         scale_factor: float = 1.1,
         min_neighbors: int = 5,
         min_face: float = 0.1,
-        search_scale: float = 2.5,
-        track_face_px: int = 80,
+        search_scale: float = 2.0,
+        track_face_px: int = 48,
     ) -> None:
         super().__init__(long_side, search_scale, track_face_px)
         path = Path(cascade)
@@ -167,8 +167,8 @@ class MediaPipeDetector(FaceDetector):
         long_side: int = 320,
         model_selection: int = 1,
         min_confidence: float = 0.5,
-        search_scale: float = 2.5,
-        track_face_px: int = 80,
+        search_scale: float = 2.0,
+        track_face_px: int = 48,
     ) -> None:
         super().__init__(long_side, search_scale, track_face_px)
         try:
@@ -210,8 +210,8 @@ class YuNetDetector(FaceDetector):
         score_threshold: float = 0.6,
         nms_threshold: float = 0.3,
         top_k: int = 50,
-        search_scale: float = 2.5,
-        track_face_px: int = 80,
+        search_scale: float = 2.0,
+        track_face_px: int = 48,
     ) -> None:
         super().__init__(long_side, search_scale, track_face_px)
         if model_path is None:

@@ -18,6 +18,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from fractions import Fraction
+from itertools import islice
 from pathlib import Path
 from typing import Any
 
@@ -150,6 +151,12 @@ class FaceCropStream:
         final_upto = -1  # boxes of frames up to here can no longer change
         next_attempt = 0
         for index, frame in enumerate(self.frames):
+            if not isinstance(frame, np.ndarray) or frame.ndim != 2:
+                got = f"{type(frame).__name__} {getattr(frame, 'shape', '')}"
+                raise TypeError(
+                    f"iter_face_crops takes gray (H, W) uint8 frames, got {got}; "
+                    "from a TimelineStream pass (frame for _, frame in timeline)"
+                )
             entry = _Entry(index, frame)
             buffer.append(entry)
             found = False
@@ -211,7 +218,7 @@ class FaceCropStream:
             history.append(None)
             return FaceFrame(entry.index, blank_crop(self.crop_size), False, None)
         before = _run_boxes(reversed(history))
-        after = _run_boxes(later.box for later in list(buffer)[: self.half_window])
+        after = _run_boxes(later.box for later in islice(buffer, self.half_window))
         reach = min(len(before), len(after))  # symmetric: no drift at the ends of a run
         history.append(entry.box)
         smoothed = median_box(np.stack([entry.box, *before[:reach], *after[:reach]]))

@@ -173,8 +173,8 @@ def _syllables(
         length = rng.uniform(*style.syllable_range_s)
         out.append(
             Syllable(
-                start=t,
-                end=t + length,
+                start=round(t, 4),
+                end=round(t + length, 4),
                 vowel=int(rng.integers(N_VOWELS)),
                 pitch=float(np.exp(0.07 * rng.standard_normal())),
                 consonant=bool(rng.random() < 0.7),
@@ -260,12 +260,12 @@ def generate_conversation(
     t = rng.uniform(*s.lead_in_s)
     silent_since = [0.0, 0.0]
     margin = s.ipu_range_s[1] + 1.0  # the last IPU must end inside the session
-    first_turn = True
+    shift: Transition | None = None  # the turn change that starts the next turn
     while t + margin < duration_s:
         listener = 1 - speaker
-        if not first_turn:
+        if shift is not None:
+            b.conv.transitions.append(shift)
             b.precursor(speaker, t)
-        first_turn = False
         n_ipus = int(rng.geometric(1.0 / s.ipus_per_turn[speaker]))
         for j in range(n_ipus):
             b.breath_before(speaker, t, silent_since[speaker])
@@ -283,7 +283,7 @@ def generate_conversation(
             np.clip(rng.normal(s.shift_offset_mean_s, s.shift_offset_sd_s), *s.shift_offset_range_s)
         )
         t = max(ipu.end + offset, b.last_end[listener] + 0.3)
-        b.conv.transitions.append(Transition("shift", ipu.end, speaker, listener, t - ipu.end))
+        shift = Transition("shift", ipu.end, speaker, listener, t - ipu.end)
         speaker = listener
     b.conv.utterances.sort(key=lambda u: u.start)
     b.conv.cues.sort(key=lambda c: c.start)

@@ -16,16 +16,20 @@ not language, and the metadata says so.
 from __future__ import annotations
 
 import datetime as dt
+import io
 import itertools
 import os
+import re
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
+import openpyxl
 import soundfile as sf
 
+from vapdata.annotations._files import atomic_write_bytes
 from vapdata.annotations.csv import write_nova_csv
 from vapdata.annotations.nova import Annotation, Label, SchemeType, annotation_filename, write_annotation
 from vapdata.annotations.vadtxt import write_vad_txt
@@ -44,6 +48,7 @@ SITES = {
 }
 OTHER_LANGUAGE_INDEX, OTHER_LANGUAGE = 5, "Spanish"
 RELEASE_SPLITS = ("train", "train", "val", "test-base")
+FIXED_TIME = dt.datetime(2016, 1, 1)  # the date stamped into the metadata workbook
 
 
 @dataclass(frozen=True)
@@ -183,22 +188,33 @@ def media_names(layout: str) -> tuple[str, str | None]:
 
 
 def write_metadata(root: Path, plans: list[SessionPlan]) -> Path:
-    """``NoXi_MetaData.xlsx`` with one row per session (``session_id``, ``Language``)."""
-    table = pd.DataFrame(
-        {
-            "session_id": [p.session_id for p in plans],
-            "Language": [p.language for p in plans],
-            "Site": [p.site for p in plans],
-            "Date": [p.date.isoformat() for p in plans],
-        }
-    )
-    path = root / METADATA_FILE
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".xlsx", dir=root)
-    os.close(fd)
-    try:
-        table.to_excel(tmp, index=False, sheet_name="sessions")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    """``NoXi_MetaData.xlsx`` with one row per session (``session_id``, ``Language``).
+
+    Byte-reproducible: the workbook's dates and the zip members' times are fixed.
+    """
+    workbook = openpyxl.Workbook()
+    sheet = workbook.active
+    sheet.title = "sessions"
+    sheet.append(["session_id", "Language", "Site", "Date"])
+    for p in plans:
+        sheet.append([p.session_id, p.language, p.site, p.date.isoformat()])
+    workbook.properties.created = workbook.properties.modified = FIXED_TIME
+    buffer = io.BytesIO()
+    workbook.save(buffer)
+    atomic_write_bytes(root / METADATA_FILE, _with_fixed_zip_times(buffer.getvalue()))
+    return root / METADATA_FILE
+
+
+def _with_fixed_zip_times(data: bytes) -> bytes:
+    """The same zip archive with every member, and the workbook's save time, at FIXED_TIME."""
+    stamp = FIXED_TIME.strftime("%Y-%m-%dT%H:%M:%SZ").encode()
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            member = zipfile.ZipInfo(info.filename, date_time=FIXED_TIME.timetuple()[:6])
+            member.compress_type = zipfile.ZIP_DEFLATED
+            content = src.read(info)
+            if info.filename == "docProps/core.xml":  # openpyxl stamps the save time here
+                content = re.sub(rb"(<dcterms:modified[^>]*>)[^<]*", rb"\g<1>" + stamp, content)
+            dst.writestr(member, content)
+    return out.getvalue()

@@ -12,13 +12,13 @@ layers (fairseq's fast path reads their weights directly, which would bypass LoR
 Dropouts are left out: the encoder is used frozen, adapted through LoRA.
 
 Causal mode (``causal=True``): the frontend's temporal convolution (kernel 5) is padded
-on the left only, the convolutional position embedding keeps only its taps at offsets
-<= 0 (the kernel is centred, so the past taps keep their trained relative positions),
-self-attention is masked, and batch-norm always uses its running statistics (batch
+on the left only (its trained, centred kernel then lags by 2 frames), the convolutional
+position embedding keeps only its taps at offsets <= 0 (the kernel is centred, so the
+past taps keep their trained relative positions), self-attention is masked, and batch-norm always uses its running statistics (batch
 statistics would mix frames across time and samples; see ``frozen_batchnorm``).
 
 Input: 88x88 grayscale mouth crops, see :func:`mouth_rois` for how they are cut from the
-toolkit's 112x112 face crops.
+toolkit's face crops.
 """
 
 from __future__ import annotations
@@ -43,9 +43,8 @@ MOUTH_SIZE = 88
 # AV-HuBERT's input normalisation, after scaling pixels to [0, 1].
 MOUTH_MEAN = 0.421
 MOUTH_STD = 0.165
-# The mouth window in the 112x112 face crop: rows 20-107, columns 12-99 (see mouth_rois).
-MOUTH_TOP = 20
-MOUTH_LEFT = 12
+# Mouth region in a face crop: centre row, centre column, side, as fractions (see mouth_rois).
+MOUTH_ROI = (0.70, 0.50, 0.50)
 # Keys of official checkpoints that the video-only encoder does not use.
 UNUSED_KEYS = ("feature_extractor_audio.", "mask_emb", "final_proj.", "label_embs_concat")
 
@@ -53,6 +52,7 @@ __all__ = [
     "AVHUBERT_SIZES",
     "AVHubertDims",
     "AVHubertVisualEncoder",
+    "MOUTH_ROI",
     "avhubert_dims_from_weights",
     "avhubert_weights",
     "load_avhubert",
@@ -79,24 +79,31 @@ AVHUBERT_SIZES: dict[str, AVHubertDims] = {
 }
 
 
-def mouth_rois(faces: Tensor) -> Tensor:
-    """AV-HuBERT input from face crops: (B, T, 112, 112) in 0-255 -> normalised (B, T, 88, 88).
+def mouth_rois(faces: Tensor, roi: tuple[float, float, float] = MOUTH_ROI) -> Tensor:
+    """AV-HuBERT input from face crops: (B, T, H, W) in 0-255 -> normalised (B, T, 88, 88).
 
-    AV-HuBERT was trained on 96x96 mouth regions (cut around the mouth landmarks of a face
-    aligned to a 256x256 mean face) and tested on their 88x88 centre. The toolkit's faces
-    are TalkNet-style crops: the centre 112x112 of a 224x224 crop spanning 2.8 half-box
-    sizes from 1 half-box above the face centre, i.e. from just above the face-box centre
-    to just below the chin, centred horizontally. There the mouth lies about 12 px below
-    the image centre and is about 64 px wide. We take the lower-centre 96x96 region (rows
-    16-111, columns 8-103) in place of AV-HuBERT's mouth ROI (no landmark alignment, no
-    rescaling: the mouth already spans a similar share of it) and its 88x88 centre, i.e.
-    rows 20-107 and columns 12-99, then scale to [0, 1] and normalise with AV-HuBERT's
-    mean 0.421 and std 0.165.
+    AV-HuBERT was trained on 96x96 mouth regions cut around the mouth landmarks of faces
+    aligned to a mean face, and tested on their 88x88 centre; in them the lips span about
+    half the width. The toolkit's face crops (vapdata.faces, defaults ``margin=0.25``,
+    ``offset_y=0``) are squares 1.5 face-boxes wide centred on the box: the box fills the
+    central 2/3 of the crop and the mouth, about 77 % down the box, lies at about 0.70 of
+    the crop height, horizontally centred, about 0.27 of the crop wide. ``roi`` = (centre
+    row, centre column, side) as fractions of the crop, default (0.70, 0.50, 0.50): the
+    stand-in for AV-HuBERT's 96x96 region (no landmark alignment). Its central 88/96 is
+    resized to 88x88 (bilinear), scaled to [0, 1] and normalised with AV-HuBERT's mean
+    0.421 and std 0.165. Other crop settings need another ``roi``.
     """
-    if faces.shape[-2:] != (112, 112):
-        raise ValueError(f"expected 112x112 face crops, got {tuple(faces.shape[-2:])}")
-    mouths = faces[..., MOUTH_TOP:MOUTH_TOP + MOUTH_SIZE, MOUTH_LEFT:MOUTH_LEFT + MOUTH_SIZE]
-    return (mouths.float() / 255.0 - MOUTH_MEAN) / MOUTH_STD
+    height, width = faces.shape[-2:]
+    centre_y, centre_x, side = roi
+    size = round(side * min(height, width) * MOUTH_SIZE / 96)
+    top, left = round(centre_y * height - size / 2), round(centre_x * width - size / 2)
+    if size < 1 or top < 0 or left < 0 or top + size > height or left + size > width:
+        raise ValueError(f"mouth region {roi} does not fit in {height}x{width} face crops")
+    mouths = faces[..., top:top + size, left:left + size].float()
+    lead = mouths.shape[:-2]
+    mouths = F.interpolate(mouths.reshape(-1, 1, size, size), size=(MOUTH_SIZE, MOUTH_SIZE),
+                           mode="bilinear", align_corners=False)
+    return (mouths.reshape(*lead, MOUTH_SIZE, MOUTH_SIZE) / 255.0 - MOUTH_MEAN) / MOUTH_STD
 
 
 # --- lip frontend (fairseq avhubert/resnet.py layout) --------------------------------------

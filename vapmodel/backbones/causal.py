@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
+    "CausalConvMixin",
     "CausalConv1d",
     "CausalConv2d",
     "CausalConv3d",
@@ -58,8 +59,11 @@ def pad_time(x: Tensor, left: int, right: int = 0, dim: int = -1, value: float =
     return F.pad(x, pads, value=value)
 
 
-class _TimeCausalConv:
-    """Mixin for ``nn.ConvNd``: pad the time axis causally when ``self.causal`` is set."""
+class CausalConvMixin:
+    """Mixin for ``nn.ConvNd``: pad the time axis causally when ``self.causal`` is set.
+
+    The base of the three causal convolutions (``isinstance`` checks use it).
+    """
 
     causal: bool
     time_dim: int
@@ -86,7 +90,7 @@ def _check_padding(conv: nn.Module) -> None:
         raise ValueError("causal convolutions need integer zero padding (not 'same'/'valid')")
 
 
-class CausalConv1d(_TimeCausalConv, nn.Conv1d):
+class CausalConv1d(CausalConvMixin, nn.Conv1d):
     """``nn.Conv1d`` over (B, C, T); causal=True pads time on the left only.
 
     Same arguments and state-dict keys as ``nn.Conv1d`` plus ``causal``; with
@@ -100,7 +104,7 @@ class CausalConv1d(_TimeCausalConv, nn.Conv1d):
         self.time_dim = -1
 
 
-class CausalConv2d(_TimeCausalConv, nn.Conv2d):
+class CausalConv2d(CausalConvMixin, nn.Conv2d):
     """``nn.Conv2d`` whose axis ``time_dim`` of the (B, C, H, W) input is time (default W)."""
 
     def __init__(self, *args, causal: bool = True, time_dim: int = -1, **kwargs) -> None:
@@ -110,7 +114,7 @@ class CausalConv2d(_TimeCausalConv, nn.Conv2d):
         self.time_dim = time_dim
 
 
-class CausalConv3d(_TimeCausalConv, nn.Conv3d):
+class CausalConv3d(CausalConvMixin, nn.Conv3d):
     """``nn.Conv3d`` whose axis ``time_dim`` of the (B, C, T, H, W) input is time (default T)."""
 
     def __init__(self, *args, causal: bool = True, time_dim: int = 2, **kwargs) -> None:

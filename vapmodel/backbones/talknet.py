@@ -419,9 +419,8 @@ class _Head(nn.Module):
 class TalkNet(Backbone):
     """TalkNet-ASD backbone: (MFCC (B, 4T, 13), faces (B, T, 112, 112)) → (B, T, 256).
 
-    ``freeze_batchnorm`` (default) keeps every BatchNorm in eval mode even while the
-    model trains: batch statistics would mix samples and frames (incl. future ones), and
-    the pretrained running statistics are what the weights expect.
+    ``freeze_batchnorm`` (default, see :class:`Backbone`) keeps the BatchNorms in eval mode
+    while training, so the batch mixes neither samples nor future frames.
     """
 
     lora_targets = (r"model\.(crossA2V|crossV2A|selfAV)\.self_attn",)
@@ -488,14 +487,6 @@ class TalkNet(Backbone):
         """Switch between the official (non-causal) and the causal computation."""
         set_causal(self, causal)
         self.causal = causal
-
-    def train(self, mode: bool = True) -> TalkNet:
-        super().train(mode)
-        if self.freeze_batchnorm:
-            for module in self.modules():
-                if isinstance(module, nn.modules.batchnorm._BatchNorm):
-                    module.eval()
-        return self
 
     # ------------------------------------------------------------------ computation
 

@@ -53,6 +53,7 @@ __all__ = [
     "load_whisper_encoder",
     "sinusoids",
     "whisper_dims_from_weights",
+    "whisper_encoder_from_checkpoint",
     "whisper_weights",
 ]
 
@@ -338,12 +339,23 @@ def load_whisper_encoder(path: str | Path, size: str | None = None, causal: bool
     :class:`CheckpointError` listing them.
     """
     path = Path(path)
-    if path.is_dir():
-        dims, weights = _read_hf_folder(path)
-        if size is not None:
-            whisper_dims_from_weights(weights, size)
-    else:
-        dims, weights = whisper_weights(load_checkpoint(path), size, source=str(path))
+    if not path.is_dir():
+        return whisper_encoder_from_checkpoint(load_checkpoint(path), size, causal, source=str(path))
+    dims, weights = _read_hf_folder(path)
+    if size is not None:
+        whisper_dims_from_weights(weights, size)
+    return _strictly_loaded(dims, weights, causal, str(path))
+
+
+def whisper_encoder_from_checkpoint(
+    checkpoint: Mapping, size: str | None = None, causal: bool = False, source: str = "checkpoint"
+) -> WhisperEncoder:
+    """:func:`load_whisper_encoder` for an already loaded openai-whisper / Lightning checkpoint."""
+    dims, weights = whisper_weights(checkpoint, size, source)
+    return _strictly_loaded(dims, weights, causal, source)
+
+
+def _strictly_loaded(dims: WhisperDims, weights: Mapping[str, Tensor], causal: bool, source: str) -> WhisperEncoder:
     encoder = WhisperEncoder(dims, causal=causal)
-    load_state_dict_strict(encoder, weights, source=str(path), ignore=("video_",))
+    load_state_dict_strict(encoder, weights, source=source, ignore=("video_",))  # Flamingo's visual keys
     return encoder

@@ -31,6 +31,7 @@ from torch import Tensor, nn
 
 from vapmodel.backbones.avhubert import (
     AVHUBERT_SIZES,
+    MOUTH_ROI,
     UNUSED_KEYS,
     AVHubertDims,
     AVHubertVisualEncoder,
@@ -48,7 +49,7 @@ from vapmodel.backbones.whisper import (
     WhisperEncoder,
     WhisperLogMel,
     load_whisper_encoder,
-    whisper_weights,
+    whisper_encoder_from_checkpoint,
 )
 
 __all__ = [
@@ -69,6 +70,7 @@ class WhisperFlamingoConfig:
     fusion_layers: int = 2
     dim: int = 256
     causal: bool = True
+    mouth_roi: tuple[float, float, float] = MOUTH_ROI  # mouth region in the face crops
 
     @classmethod
     def from_sizes(cls, whisper: str = "small", avhubert: str = "large", **kwargs) -> WhisperFlamingoConfig:
@@ -166,7 +168,7 @@ class WhisperFlamingo(Backbone):
                 f"audio has {audio.shape[-1]} samples for {frames} video frames; "
                 f"expected {frames * SAMPLES_PER_FRAME} ({SAMPLES_PER_FRAME} per frame)"
             )
-        return {"mel": self.log_mel(audio), "mouths": mouth_rois(faces)}
+        return {"mel": self.log_mel(audio), "mouths": mouth_rois(faces, self.config.mouth_roi)}
 
     def encode(self, mel: Tensor, mouths: Tensor) -> Tensor:
         """(B, T, dim) at 25 Hz from :meth:`features`."""
@@ -206,9 +208,7 @@ class WhisperFlamingo(Backbone):
         if whisper is not None:
             audio = load_whisper_encoder(whisper, whisper_size, causal=causal)
         elif flamingo_checkpoint is not None:
-            audio_dims, audio_weights = whisper_weights(flamingo_checkpoint, whisper_size, str(flamingo))
-            audio = WhisperEncoder(audio_dims, causal=causal)
-            load_state_dict_strict(audio, audio_weights, source=str(flamingo), ignore=("video_",))
+            audio = whisper_encoder_from_checkpoint(flamingo_checkpoint, whisper_size, causal, str(flamingo))
         else:
             audio = WhisperEncoder(WHISPER_SIZES[whisper_size or "small"], causal=causal)
         video_source = avhubert if avhubert is not None else flamingo
@@ -252,7 +252,7 @@ def flamingo_fusion_weights(state: Mapping[str, Tensor], fusion_layers: int) -> 
 def build_whisper_flamingo(
     size: str = "base",
     causal: bool = True,
-    whisper_size: str = "small",
+    whisper_size: str | None = None,
     avhubert_size: str = "large",
     fusion_layers: int = 2,
     dim: int = 256,
@@ -262,9 +262,10 @@ def build_whisper_flamingo(
 ) -> WhisperFlamingo:
     """The backbone from config options (``backbone.options`` of a run config).
 
-    ``size="tiny"``: the random test-sized network. Otherwise Whisper ``whisper_size`` +
-    AV-HuBERT ``avhubert_size``; with checkpoints (see :meth:`WhisperFlamingo.from_pretrained`)
-    the sizes come from the files (``whisper_size`` still names the heads of Lightning files).
+    ``size="tiny"``: the random test-sized network. Otherwise Whisper ``whisper_size``
+    (default "small") + AV-HuBERT ``avhubert_size``; with checkpoints (see
+    :meth:`WhisperFlamingo.from_pretrained`) the sizes come from the files and
+    ``whisper_size``, if given, is checked against them.
     """
     if size == "tiny":
         return WhisperFlamingo(replace(WhisperFlamingoConfig.tiny(causal), dim=dim))
@@ -279,6 +280,6 @@ def build_whisper_flamingo(
             causal=causal,
         )
     config = WhisperFlamingoConfig.from_sizes(
-        whisper_size, avhubert_size, fusion_layers=fusion_layers, dim=dim, causal=causal
+        whisper_size or "small", avhubert_size, fusion_layers=fusion_layers, dim=dim, causal=causal
     )
     return WhisperFlamingo(config)

@@ -1,0 +1,343 @@
+"""vapdata.build: per-session pipeline and corpus orchestration.
+
+Fast tests inject synthetic streams (FakeMedia) whose values encode their own frame
+index, so alignment, masks and VA can be checked exactly; end-to-end tests build tiny
+`vapdata synth` corpora of each layout through the real media, face and VA modules.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vapdata.build import (
+    BuildConfig,
+    RollingBuffer,
+    build_corpus,
+    build_session,
+    select_part,
+)
+from vapdata.cli import main as vapdata_main
+from vapdata.index import read_index, read_index_file
+from vapdata.session import Session, Speaker
+from vapdata.shards import (
+    CROP_SIZE,
+    NO_FACE_GREY,
+    ChunkLayout,
+    iter_shard_chunks,
+    session_shards,
+)
+from vapmodel.objective import segments_to_va
+
+FAST = BuildConfig(chunk_s=8.0, window_s=4.0, stride_s=0.5, face_preset="ultrafast")
+SEGMENTS = ([(0.5, 2.0), (6.1, 9.3)], [(2.2, 5.9), (10.0, 11.5)])
+ABSENT = range(100, 140)  # speaker B has no face on these frames
+
+
+@dataclass
+class FakeVA:
+    segments: tuple
+    source: str = "fake"
+    notes: tuple = ()
+
+    def frames(self, frame_hz, duration_s):
+        return segments_to_va(self.segments, duration_s, frame_hz)
+
+    def to_json(self):
+        return {k: [list(s) for s in track] for k, track in zip("ab", self.segments)}
+
+
+@dataclass
+class FakeFace:
+    crop: np.ndarray
+    present: bool
+
+
+class FakeFaces:
+    """Face frames whose pixel value is the frame index mod 200; B has a gap."""
+
+    def __init__(self, speaker: int, n_frames: int, shift: int) -> None:
+        self.speaker, self.n_frames, self.shift = speaker, n_frames, shift
+        self.stats = {"coverage": 1.0 if speaker == 0 else 1 - len(ABSENT) / n_frames}
+
+    def __iter__(self):
+        for index in range(self.n_frames):
+            source = index + self.shift
+            present = not (self.speaker == 1 and index in ABSENT)
+            crop = np.full((CROP_SIZE, CROP_SIZE), 20 + source % 200, np.uint8)
+            yield FakeFace(crop if present else np.full_like(crop, NO_FACE_GREY), present)
+
+
+class FakeMedia:
+    """SessionMedia with known streams: audio sample value encodes its frame index."""
+
+    def __init__(self, duration_a=12.4, duration_b=12.9, video=12.0, fail_at_s=None):
+        self.durations_s = {"audio_a": duration_a, "audio_b": duration_b,
+                            "video_a": video, "video_b": video}
+        self.fail_at_s = fail_at_s
+
+    def durations(self):
+        return dict(self.durations_s)
+
+    def va(self, duration_s):
+        return FakeVA(SEGMENTS)
+
+    def audio_blocks(self, speaker):
+        total = int(self.durations_s[f"audio_{'ab'[speaker]}"] * 16000)
+
+        def blocks():
+            for start in range(0, total, 7000):  # blocks not aligned with frames or chunks
+                if self.fail_at_s is not None and start > self.fail_at_s * 16000:
+                    raise OSError("simulated read error in the middle of the session")
+                index = np.arange(start, min(start + 7000, total)) // 640
+                yield ((index % 100) / 1000.0 + speaker * 0.5).astype(np.float32)
+
+        return blocks(), lambda: {"silent": False, "clipped_fraction": 0.0}
+
+    def faces(self, speaker, n_frames, shift_s):
+        return FakeFaces(speaker, n_frames, int(round(shift_s * 25)))
+
+    def detector_info(self):
+        return {"name": "fake"}
+
+
+def make_session(root: Path, number: int, language: str = "en") -> Session:
+    """A Session whose files exist (for fingerprints); the media come from FakeMedia."""
+    folder = root / f"s{number:03d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    speakers = []
+    for role in ("expert", "novice"):
+        audio = folder / f"{role}.audio.wav"
+        audio.write_bytes(b"fake")
+        speakers.append(Speaker(role=role, audio=audio))
+    return Session(f"fake/{number:03d}", "fake", folder.name, folder, "A", tuple(speakers), language)
+
+
+MEDIA: dict[str, FakeMedia] = {}
+
+
+def fake_builder(session, out_dir, config, progress):
+    return build_session(session, out_dir, config, MEDIA.get(session.id, FakeMedia()), progress=False)
+
+
+def build(sessions, out, **kwargs):
+    return build_corpus(sessions, out, kwargs.pop("config", FAST), progress=False,
+                        builder=fake_builder, **kwargs)
+
+
+@pytest.fixture()
+def fake_build(tmp_path):
+    sessions = [make_session(tmp_path / "corpus", n) for n in (1, 2)]
+    outcome = build(sessions, tmp_path / "shards")
+    return sessions, tmp_path / "shards", outcome
+
+
+def chunks_of(shards_dir: Path, session_id: str):
+    return list(iter_shard_chunks(session_shards(shards_dir, [session_id])))
+
+
+# --- per session, exact checks on injected streams ----------------------------------
+
+
+def test_timeline_is_trimmed_to_the_shortest_stream(fake_build):
+    _, shards, outcome = fake_build
+    entry = read_index(shards)[0]
+    assert outcome.ok and entry.n_frames == 300  # video 12.0 s is the shortest
+    chunks = chunks_of(shards, entry.id)
+    assert chunks[-1].meta["start_frame"] + chunks[-1].n_frames == 300
+    for chunk in chunks:
+        assert chunk.audio.shape == (2, 640 * chunk.n_frames)
+
+
+def test_audio_and_faces_are_aligned_frame_by_frame(fake_build):
+    _, shards, _ = fake_build
+    for chunk in chunks_of(shards, "fake/001"):
+        frames = chunk.start_frame + np.arange(chunk.n_frames)
+        audio_frame = np.round(chunk.audio[0].reshape(chunk.n_frames, 640) * 1000).astype(int)
+        assert (audio_frame == (frames % 100)[:, None]).all()
+        face_value = np.median(chunk.faces[0], axis=(1, 2))
+        assert np.abs(face_value - (20 + frames % 200)).max() <= 2  # lossy H.264, small error
+
+
+def test_mask_marks_frames_without_a_face(fake_build):
+    _, shards, _ = fake_build
+    for chunk in chunks_of(shards, "fake/001"):
+        frames = chunk.start_frame + np.arange(chunk.n_frames)
+        expected = ~np.isin(frames, list(ABSENT))
+        assert (chunk.mask[:, 1] == expected).all() and chunk.mask[:, 0].all()
+        if (~expected).any():
+            assert np.abs(chunk.faces[1][~expected].astype(int) - NO_FACE_GREY).max() <= 2
+
+
+def test_va_frames_and_segments_match_the_source(fake_build):
+    _, shards, _ = fake_build
+    reference = segments_to_va(SEGMENTS, 12.0, 25)
+    for chunk in chunks_of(shards, "fake/001"):
+        s = chunk.start_frame
+        assert (chunk.va == reference[s : s + chunk.n_frames]).all()
+        start, end = chunk.meta["start_s"], chunk.meta["end_s"]
+        for key, track in zip("ab", SEGMENTS):
+            overlapping = [list(seg) for seg in track if seg[1] > start and seg[0] < end]
+            assert chunk.va_segments[key] == overlapping
+
+
+def test_every_window_is_recoverable_from_exactly_one_chunk(fake_build):
+    _, shards, _ = fake_build
+    chunks = chunks_of(shards, "fake/001")
+    layout = ChunkLayout(**chunks[0].meta["layout"])
+    reference = segments_to_va(SEGMENTS, 12.0, 25)
+    n_frames = chunks[0].meta["session_n_frames"]
+    seen = []
+    for chunk in chunks:
+        span = layout.chunks(n_frames)[chunk.meta["chunk_index"]]
+        for window, offset in layout.windows_in_chunk(span, n_frames):
+            cut = chunk.va[offset : offset + layout.window_frames]
+            start = layout.window_start_frame(window)
+            assert (cut == reference[start : start + layout.window_frames]).all()
+            seen.append(window)
+    assert seen == list(range(layout.n_windows(n_frames)))
+
+
+def test_av_shift_is_applied_to_the_video_only_when_asked(tmp_path):
+    session = make_session(tmp_path, 5)
+    media = FakeMedia()
+    result = build_session(session, tmp_path / "plain", FAST, media, progress=False)
+    assert result.report["av_shift_frames"] == [0, 0]
+    shifted_config = BuildConfig(**{**FAST.__dict__, "av_shift": True})
+    # fake faces carry no mouth signal, so the estimate is unreliable and nothing shifts
+    result = build_session(session, tmp_path / "shifted", shifted_config, media, progress=False)
+    assert not any(o["reliable"] for o in result.report["av_offsets"])
+    assert result.report["av_shift_frames"] == [0, 0]
+
+
+def test_rolling_buffer_keeps_memory_to_one_request():
+    blocks = (np.arange(i, i + 7) for i in range(0, 70, 7))
+    buffer = RollingBuffer(blocks)
+    assert buffer.take(0, 10).tolist() == list(range(10))
+    assert buffer.take(5, 12).tolist() == list(range(5, 12))
+    assert buffer.end - buffer.start <= 7 + 7  # held: the request plus one block
+    assert buffer.take(65, 75).tolist() == [65, 66, 67, 68, 69, 0, 0, 0, 0, 0]
+    with pytest.raises(ValueError):
+        buffer.take(0, 3)
+
+
+# --- orchestration ------------------------------------------------------------------
+
+
+def test_rerun_skips_unchanged_rebuilds_changed_and_force(fake_build):
+    sessions, shards, _ = fake_build
+    again = build(sessions, shards)
+    assert [r["status"] for r in again.records] == ["skipped", "skipped"]
+    (sessions[1].speakers[0].audio).write_bytes(b"changed input")
+    changed = build(sessions, shards)
+    assert [r["status"] for r in changed.records] == ["skipped", "ok"]
+    forced = build(sessions, shards, force=True)
+    assert [r["status"] for r in forced.records] == ["ok", "ok"]
+    new_config = build(sessions, shards, config=BuildConfig(**{**FAST.__dict__, "face_crf": 30}))
+    assert [r["status"] for r in new_config.records] == ["ok", "ok"]
+
+
+def test_killed_build_leaves_no_complete_looking_shard_and_resumes(tmp_path):
+    sessions = [make_session(tmp_path / "corpus", n) for n in (1, 2)]
+    shards = tmp_path / "shards"
+    MEDIA["fake/002"] = FakeMedia(fail_at_s=9.0)  # dies after its first chunk was written
+    try:
+        first = build(sessions, shards)
+    finally:
+        MEDIA.pop("fake/002")
+    assert [r["status"] for r in first.records] == ["ok", "failed"]
+    assert "simulated read error" in first.failed[0]["reason"]
+    assert not list(shards.glob("fake-002-*"))  # temporary shard removed, none renamed
+    assert [e.id for e in read_index(shards)] == ["fake/001"]
+    # a hard kill leaves a temporary file behind: the next run removes it and builds
+    (shards / "fake-002-000000.tar.partial").write_bytes(b"half a shard")
+    second = build(sessions, shards)
+    assert [r["status"] for r in second.records] == ["skipped", "ok"]
+    assert not list(shards.glob("*.partial"))
+    report = json.loads((shards / "build_report.json").read_text())
+    assert report["summary"]["ok"] == 1 and report["summary"]["skipped"] == 1
+
+
+def test_corrupt_session_is_reported_while_the_rest_builds(tmp_path, capsys):
+    sessions = [make_session(tmp_path / "corpus", n) for n in (1, 2, 3)]
+    MEDIA["fake/002"] = FakeMedia(duration_a=0.0)  # no common span: cannot be built
+    try:
+        outcome = build(sessions, tmp_path / "shards")
+    finally:
+        MEDIA.pop("fake/002")
+    status = {r["id"]: r["status"] for r in outcome.records}
+    assert status == {"fake/001": "ok", "fake/002": "failed", "fake/003": "ok"}
+    assert not outcome.ok
+    report = json.loads(outcome.report_path.read_text())
+    failed = [r for r in report["sessions"] if r["status"] == "failed"]
+    assert failed[0]["id"] == "fake/002" and "no common span" in failed[0]["reason"]
+
+
+def test_parts_split_the_work_and_merge_into_one_index(tmp_path):
+    sessions = [make_session(tmp_path / "corpus", n) for n in (1, 2, 3)]
+    ids = [[s.id for s in select_part(sessions, p, 2)] for p in (1, 2)]
+    assert ids == [["fake/001", "fake/003"], ["fake/002"]]
+    shards = tmp_path / "shards"
+    for part in (1, 2):
+        build(sessions, shards, part=(part, 2))
+    assert len(read_index_file(shards / "index.part-001-of-002.jsonl")) == 2
+    assert vapdata_main(["index", str(shards)]) == 0
+    assert [e.id for e in read_index(shards)] == ["fake/001", "fake/002", "fake/003"]
+
+
+def test_parallel_jobs_build_the_same_bytes(tmp_path, fake_build):
+    sessions, serial, _ = fake_build
+    build(sessions, tmp_path / "parallel", jobs=2)
+    a = {e.id: [s.sha256 for s in e.shards] for e in read_index(serial)}
+    b = {e.id: [s.sha256 for s in e.shards] for e in read_index(tmp_path / "parallel")}
+    assert a == b
+
+
+# --- end to end on synthetic corpora ---------------------------------------------------
+
+
+def synth_corpus(root: Path, layout: str, sessions: int, minutes: float) -> Path:
+    from vapdata.synth import synthesize_corpus
+
+    synthesize_corpus(root, sessions=sessions, minutes=minutes, layout=layout, seed=3,
+                      drop_file=False, progress=False)
+    return root
+
+
+E2E = ["--chunk-s", "16", "--window-s", "12", "--face-preset", "veryfast", "--no-progress"]
+
+
+@pytest.mark.slow
+def test_end_to_end_layout_a_builds_verifies_and_reproduces(tmp_path):
+    root = synth_corpus(tmp_path / "noxi", "A", sessions=2, minutes=0.4)
+    out = tmp_path / "shards"
+    assert vapdata_main(["build", "noxi", "--root", str(root), "--out", str(out), *E2E]) == 0
+    entries = read_index(out)
+    assert len(entries) == 2 and all(e.va_source.startswith("nova") for e in entries)
+    assert all(min(e.face_coverage) >= 0.95 for e in entries)
+    chunks = list(iter_shard_chunks(session_shards(out, [entries[0].id])))
+    assert sum(c.mask.mean() for c in chunks) / len(chunks) >= 0.95
+    assert vapdata_main(["verify", str(out), "--no-progress"]) == 0
+    again = tmp_path / "again"
+    assert vapdata_main(["build", "noxi", "--root", str(root), "--out", str(again), *E2E]) == 0
+    for a, b in zip(entries, read_index(again)):
+        assert [s.sha256 for s in a.shards] == [s.sha256 for s in b.shards]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("layout", ["B", "C"])
+def test_end_to_end_layouts_b_and_c(tmp_path, layout):
+    root = synth_corpus(tmp_path / "noxi", layout, sessions=1, minutes=0.25)
+    out = tmp_path / "shards"
+    assert vapdata_main(["build", "noxi", "--root", str(root), "--out", str(out), *E2E]) == 0
+    (entry,) = read_index(out)
+    chunks = list(iter_shard_chunks(session_shards(out, [entry.id])))
+    assert chunks[-1].start_frame + chunks[-1].n_frames == entry.n_frames
+    if layout == "C":  # audio only: faces are marked absent, never silently zero
+        assert not any(c.mask.any() for c in chunks)
+        assert all((c.faces == NO_FACE_GREY).mean() > 0.99 for c in chunks)
+    assert sum(c.va.sum() for c in chunks) > 0

@@ -1,0 +1,92 @@
+"""Benchmark `vapdata build` against the decode-only floor (not a test).
+
+    python tools/bench_build.py [--minutes 1] [--session DIR_OF_A_LAYOUT_A_SESSION]
+
+Generates one synthetic NoXi session (or takes a corpus folder), then prints side by
+side: time to decode both videos onto the 25 fps timeline (the floor any build pays),
+full build time, their ratio, x real time, peak memory of each (its own process, so
+the numbers do not mix) and shard bytes per hour of session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+
+def _decode_only(root: str, queue) -> None:
+    from vapdata.corpora import discover
+    from vapdata.media.video import iter_timeline_frames
+
+    (session,) = discover("noxi", root)[:1]
+    started = time.perf_counter()
+    frames = 0
+    for speaker in session.speakers:
+        for _ in iter_timeline_frames(speaker.video, fps=25.0, gray=True):
+            frames += 1
+    queue.put({"seconds": time.perf_counter() - started, "frames": frames, **_peak()})
+
+
+def _full_build(root: str, out: str, queue) -> None:
+    from vapdata.build import BuildConfig, build_corpus
+    from vapdata.corpora import discover
+
+    sessions = discover("noxi", root)[:1]
+    started = time.perf_counter()
+    outcome = build_corpus(sessions, out, BuildConfig(), progress=False)
+    seconds = time.perf_counter() - started
+    record = outcome.records[0]
+    queue.put({"seconds": seconds, "status": record["status"], "bytes": record.get("bytes", 0),
+               "duration_s": record.get("timeline", {}).get("duration_s", 0.0),
+               "reason": record.get("reason"), **_peak()})
+
+
+def _peak() -> dict:
+    return {"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def _in_process(target, *args) -> dict:
+    """Run ``target`` in a fresh process so its peak memory is its own."""
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    process = context.Process(target=target, args=(*args, queue))
+    process.start()
+    result = queue.get()
+    process.join()
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=1.0, help="synthetic session length")
+    parser.add_argument("--root", default=None, help="a corpus folder instead (first session)")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.root
+        if root is None:
+            from vapdata.synth import synthesize_corpus
+
+            root = str(Path(tmp) / "corpus")
+            synthesize_corpus(root, sessions=1, minutes=args.minutes, layout="A", seed=0,
+                              drop_file=False, progress=False)
+        decode = _in_process(_decode_only, root)
+        build = _in_process(_full_build, root, str(Path(tmp) / "shards"))
+    if build["status"] != "ok":
+        raise SystemExit(f"build failed: {build['reason']}")
+    hours = build["duration_s"] / 3600
+    print(f"session: {build['duration_s']:.1f} s, {decode['frames']} video frames decoded")
+    print(f"{'':22}{'decode only':>14}{'full build':>14}")
+    print(f"{'seconds':22}{decode['seconds']:14.2f}{build['seconds']:14.2f}")
+    print(f"{'x real time':22}{build['duration_s'] / decode['seconds']:14.2f}"
+          f"{build['duration_s'] / build['seconds']:14.2f}")
+    print(f"{'peak memory (MB)':22}{decode['peak_mb']:14.0f}{build['peak_mb']:14.0f}")
+    print(f"build / decode ratio: {build['seconds'] / decode['seconds']:.2f}")
+    print(f"shard bytes per session hour: {build['bytes'] / hours / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()
