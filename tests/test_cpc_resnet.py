@@ -192,3 +192,17 @@ def test_training_mode_keeps_batchnorm_statistics_frozen_and_causal():
     before, after = model(audio, faces), model(audio, changed)
     assert torch.equal(model.resnet.stem[1].running_mean, running)
     torch.testing.assert_close(before[:, :3], after[:, :3], atol=1e-6, rtol=0)
+
+
+def test_lora_adapts_encoder_convs_and_keeps_new_layers_trainable():
+    from vapmodel.lora import apply_lora, lora_target_names
+
+    model = CPCResNet(CPCResNetConfig.tiny())
+    targets = lora_target_names(model)
+    assert {f"cpc.gEncoder.conv{i}" for i in range(5)} <= set(targets)
+    assert any(name.startswith("resnet.layer4") for name in targets)
+    apply_lora(model, report=False)
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert any("lora_" in n for n in trainable)
+    assert {"audio_proj.weight", "video_proj.weight"} <= {n.split("base_layer.")[-1] for n in trainable}
+    assert not any(n.startswith("cpc.gAR") for n in trainable)

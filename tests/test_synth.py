@@ -17,7 +17,7 @@ from vapdata.corpora import discover
 from vapdata.faces.detectors import HaarDetector
 from vapdata.media.video import iter_timeline_frames, probe_video
 from vapdata.synth import MANIFEST_FILE, generate_conversation, synthesize_corpus
-from vapdata.synth.face import face_tracks
+from vapdata.synth.face import FaceRenderer, draw_look, face_tracks, write_video
 from vapdata.va import session_va
 from vapmodel.events import extract_events, floor_transfer_offsets
 
@@ -180,28 +180,27 @@ def test_cues_precede_shifts_and_backchannels_but_not_holds():
         assert tracks[u.speaker].nod[int((u.start - 0.1) * fps)] > 0.2
 
 
-def test_precursor_is_visible_in_the_decoded_video(corpus_a, sessions_a, manifest_a):
-    """Listener's face changes before a shift, but not during a hold pause."""
-    record, session = manifest_a["sessions"][0], sessions_a[0]
-    videos = [
-        np.stack([f for _, f in iter_timeline_frames(sp.video, fps=25, gray=True)])
-        for sp in session.speakers
-    ]
+def test_precursor_is_visible_in_the_decoded_video(tmp_path):
+    """The listener's face changes before a shift, but not during a pause within a turn."""
+    fps, conv = 25, generate_conversation(75, np.random.default_rng(4))
+    videos = []
+    for speaker in (0, 1):
+        tracks = face_tracks(conv, speaker, fps, np.random.default_rng(speaker))
+        path = write_video(tmp_path / f"{speaker}.mp4", FaceRenderer(draw_look(np.random.default_rng(9)), 160, 120).frames(tracks), fps, 160, 120)
+        videos.append(np.stack([f for _, f in iter_timeline_frames(path, fps=fps, gray=True)]))
 
     def change(speaker: int, probe_s: float, reference_s: float) -> float:
-        a, b = videos[speaker][int(probe_s * 25)], videos[speaker][int(reference_s * 25)]
+        a, b = videos[speaker][int(probe_s * fps)], videos[speaker][int(reference_s * fps)]
         return float(np.abs(a.astype(np.int16) - b).mean())
 
     shift_change, hold_change = [], []
-    for t in record["transitions"]:
-        onset = t["time"] + t["offset_s"]
-        if t["time"] - 0.8 < 0:
-            continue
-        if t["kind"] == "shift":
-            shift_change.append(change(t["to_speaker"], onset - 0.05, min(t["time"], onset) - 0.8))
+    for t in (t for t in conv.transitions if t.time > 1.0):
+        onset = t.time + t.offset_s
+        if t.kind == "shift":
+            shift_change.append(change(t.to_speaker, onset - 0.05, min(t.time, onset) - 0.8))
         else:
-            hold_change.append(change(1 - t["from_speaker"], onset - 0.05, t["time"] - 0.8))
-    assert shift_change and hold_change
+            hold_change.append(change(1 - t.from_speaker, onset - 0.05, t.time - 0.8))
+    assert len(shift_change) >= 3 and len(hold_change) >= 5
     assert np.median(shift_change) > 2 * np.median(hold_change)
 
 

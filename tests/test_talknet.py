@@ -12,7 +12,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from vapmodel.backbones.talknet import CheckpointMismatchError, TalkNet, TalkNetConfig, mfcc
+from vapmodel.backbones.checkpoints import CheckpointError
+from vapmodel.backbones.talknet import TalkNet, TalkNetConfig, mfcc
 
 OFFICIAL_PARAMETERS = 15_743_451
 
@@ -207,12 +208,12 @@ def test_from_pretrained_lists_every_mismatch(layout, tmp_path):
     state["lossV.FC.weight"] = torch.zeros(2, 64)
     path = tmp_path / "broken.model"
     torch.save(state, path)
-    with pytest.raises(CheckpointMismatchError) as error:
+    with pytest.raises(CheckpointError) as error:
         TalkNet.from_pretrained(path)
     message = str(error.value)
     assert "1 missing" in message and "model.selfAV.norm1.weight" in message
     assert "1 unexpected" in message and "model.extra.weight" in message
-    assert "1 mis-shaped" in message and "lossV.FC.weight: checkpoint (2, 64) vs model (2, 128)" in message
+    assert "1 mis-shaped" in message and "lossV.FC.weight: checkpoint (2, 64), model (2, 128)" in message
 
 
 # ---------------------------------------------------------------- equivalence

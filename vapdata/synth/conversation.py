@@ -25,6 +25,7 @@ N_VOWELS = 6  # the vowel inventory of vapdata.synth.audio (a, e, i, o, u, schwa
 CONSONANTS = "bdgklmnprstvz"
 VOWEL_LETTERS = "aeiouə"
 BACKCHANNEL_WORDS = ("mhm", "yeah", "okay", "right", "uh-huh")
+END_MARGIN_S = 0.5  # silence kept at the end of a session
 
 
 @dataclass(frozen=True)
@@ -209,8 +210,10 @@ class _Builder:
         self.last_end = [0.0, 0.0]  # end of each speaker's latest utterance
 
     def ipu(self, speaker: int, start: float) -> Utterance:
+        """An IPU from ``start``, cut short where the session ends."""
         s = self.style
         duration = _lognormal(self.rng, s.ipu_median_s, s.ipu_sigma, *s.ipu_range_s)
+        duration = min(duration, self.conv.duration - END_MARGIN_S - s.syllable_range_s[1] - start)
         syllables = _syllables(self.rng, start, duration, s)
         utterance = Utterance(speaker, "ipu", syllables, _pseudo_text(self.rng, syllables))
         self.conv.utterances.append(utterance)
@@ -259,9 +262,9 @@ def generate_conversation(
     speaker = EXPERT if rng.random() < 0.7 else NOVICE
     t = rng.uniform(*s.lead_in_s)
     silent_since = [0.0, 0.0]
-    margin = s.ipu_range_s[1] + 1.0  # the last IPU must end inside the session
+    latest_start = duration_s - END_MARGIN_S - s.ipu_range_s[0]  # room for one more IPU
     shift: Transition | None = None  # the turn change that starts the next turn
-    while t + margin < duration_s:
+    while t < latest_start:
         listener = 1 - speaker
         if shift is not None:
             b.conv.transitions.append(shift)
@@ -270,13 +273,13 @@ def generate_conversation(
         for j in range(n_ipus):
             b.breath_before(speaker, t, silent_since[speaker])
             ipu = b.ipu(speaker, t)
-            last = j == n_ipus - 1 or ipu.end + margin >= duration_s
+            pause = _lognormal(rng, s.pause_median_s, s.pause_sigma, *s.pause_range_s)
+            last = j == n_ipus - 1 or ipu.end + pause >= latest_start
             if not last:  # a listener about to take the turn does not backchannel
                 b.backchannel(listener, ipu)
             silent_since[speaker] = ipu.end
             if last:
                 break
-            pause = _lognormal(rng, s.pause_median_s, s.pause_sigma, *s.pause_range_s)
             b.conv.transitions.append(Transition("hold", ipu.end, speaker, speaker, pause))
             t = ipu.end + pause
         offset = float(

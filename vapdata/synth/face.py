@@ -24,7 +24,7 @@ from vapdata.synth.audio import VOWEL_OPENNESS
 from vapdata.synth.conversation import Conversation
 
 PRECURSOR_MOUTH = 0.5  # mouth opening of a precursor (an in-breath before speaking)
-LIFT_PX = 0.09  # head lift of a precursor, in face heights
+LIFT_PX = 0.12  # head lift of a precursor, in face heights
 NOD_PX = 0.12  # depth of a nod, in face heights
 
 
@@ -115,9 +115,9 @@ def face_tracks(
         eyelid=_blinks(t, rng),
         lift=lift,
         nod=nod,
-        dx=_drift(t, rng, 0.05),
-        dy=_drift(t, rng, 0.03) + speaking_bob,
-        roll_deg=_drift(t, rng, 3.0),
+        dx=_drift(t, rng, 0.03),
+        dy=_drift(t, rng, 0.02) + speaking_bob,
+        roll_deg=_drift(t, rng, 2.0),
     )
 
 

@@ -26,10 +26,14 @@ class Backbone(nn.Module):
     dim: int = 256
     frame_hz: int = VIDEO_FPS
     causal: bool = True
-    # Module-name patterns LoRA should target, and the default rank/alpha for this backbone.
+    # Regular expressions matched (re.match, from the start) against module names: the
+    # layers LoRA adapts (see vapmodel.lora), and the default rank/alpha for this backbone.
     lora_targets: tuple[str, ...] = ()
     lora_r: int = 16
     lora_alpha: int = 16
+    # Sub-modules added around the pretrained parts (fusion, projections): fully trainable
+    # under LoRA, where everything else is frozen.
+    new_modules: tuple[str, ...] = ()
     # Keep BatchNorm layers in eval mode while training: batch statistics would mix
     # samples and frames (future ones included, breaking causality), and the pretrained
     # running statistics are what the weights expect.

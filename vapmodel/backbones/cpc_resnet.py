@@ -215,9 +215,12 @@ class CPCResNet(Backbone):
         self.register_buffer("face_std", torch.tensor(KINETICS_STD).view(1, 3, 1, 1, 1), persistent=False)
         self.set_causal(c.causal)
 
-    lora_targets = ("cpc.gEncoder.conv", "resnet.layer3", "resnet.layer4")
+    # CPC's conv encoder and the two deepest ResNet stages; the GRU/LSTM stays frozen
+    # (peft has no LoRA for recurrent layers). The layers added here train fully.
+    lora_targets = (r"cpc\.gEncoder\.conv\d", r"resnet\.layer[34]")
     lora_r = 8
     lora_alpha = 16
+    new_modules = ("audio_proj", "video_proj", "fusion")
 
     def set_causal(self, causal: bool) -> None:
         """Switch every temporal convolution and the fusion mask between causal and not."""

@@ -39,8 +39,9 @@ from .causal import (
     cumulative_mean,
     set_causal,
 )
+from .checkpoints import CheckpointError, load_checkpoint, load_state_dict_strict
 
-__all__ = ["TalkNet", "TalkNetConfig", "CheckpointMismatchError", "mfcc"]
+__all__ = ["TalkNet", "TalkNetConfig", "mfcc"]
 
 FACE_MEAN = 0.4161
 FACE_STD = 0.1688
@@ -83,10 +84,6 @@ class TalkNetConfig:
             heads=2,
             se_reduction=2,
         )
-
-
-class CheckpointMismatchError(ValueError):
-    """A checkpoint whose keys or shapes differ from the module's (the message lists them)."""
 
 
 # ---------------------------------------------------------------------------- MFCC
@@ -456,12 +453,12 @@ class TalkNet(Backbone):
     ) -> TalkNet:
         """Load an official ``pretrain_TalkSet.model``/``pretrain_AVA.model`` strictly.
 
-        Raises :class:`CheckpointMismatchError` listing missing, unexpected and mis-shaped
+        Raises :class:`~vapmodel.backbones.checkpoints.CheckpointError` listing missing, unexpected and mis-shaped
         keys. ``causal`` only changes the computation, not the weights.
         """
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = load_checkpoint(path)
         if not isinstance(state, dict):
-            raise CheckpointMismatchError(f"{path}: expected a state dict, got {type(state).__name__}")
+            raise CheckpointError(f"{path}: expected a state dict, got {type(state).__name__}")
         network = cls(config, causal=causal)
         network.load_official_state_dict(state, source=str(path))
         return network.eval()
@@ -469,17 +466,7 @@ class TalkNet(Backbone):
     def load_official_state_dict(self, state: dict[str, Tensor], source: str = "checkpoint") -> None:
         """Load a flat official state dict (optional ``module.`` prefix) or fail with a list."""
         state = {key.removeprefix("module."): value for key, value in state.items()}
-        expected = self.state_dict()
-        missing = sorted(set(expected) - set(state))
-        unexpected = sorted(set(state) - set(expected))
-        misshaped = sorted(
-            f"{key}: checkpoint {tuple(state[key].shape)} vs model {tuple(expected[key].shape)}"
-            for key in set(expected) & set(state)
-            if tuple(state[key].shape) != tuple(expected[key].shape)
-        )
-        if missing or unexpected or misshaped:
-            raise CheckpointMismatchError(_mismatch_report(source, missing, unexpected, misshaped))
-        self.load_state_dict(state, strict=True)
+        load_state_dict_strict(self, state, source=f"{source} (expected an official TalkNet state dict)")
 
     # ------------------------------------------------------------------ modes
 
@@ -518,13 +505,3 @@ def _check_lengths(mfcc: Tensor, faces: Tensor) -> None:
                          f"{tuple(mfcc.shape)} and {tuple(faces.shape)}")
     if mfcc.shape[1] != MFCC_PER_FRAME * faces.shape[1]:
         raise ValueError(f"mfcc has {mfcc.shape[1]} frames, expected 4 × {faces.shape[1]} face frames")
-
-
-def _mismatch_report(source: str, missing: list[str], unexpected: list[str], misshaped: list[str]) -> str:
-    lines = [f"{source} does not match the TalkNet layout:"]
-    for title, keys in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
-        if keys:
-            lines.append(f"  {len(keys)} {title} key(s):")
-            lines += [f"    {key}" for key in keys]
-    lines.append("Expected an official pretrain_TalkSet.model / pretrain_AVA.model state dict.")
-    return "\n".join(lines)
