@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import random
 from pathlib import Path
 
@@ -10,7 +11,14 @@ import pytest
 import torch
 
 from vapdata.index import IndexEntry, write_index
-from vapdata.shards import FORMAT_VERSION, Chunk, ChunkLayout, SessionShardWriter, encode_sample, sample_key
+from vapdata.shards import (
+    FORMAT_VERSION,
+    Chunk,
+    ChunkLayout,
+    SessionShardWriter,
+    encode_sample,
+    sample_key,
+)
 from vapmodel.data import (
     WindowSpec,
     WindowStream,
@@ -85,10 +93,7 @@ def write_test_shards(
             n_samples=len(spans),
         ))
     write_index(shards_dir, entries)
-    (shards_dir / "build_config.json").write_text(
-        '{"layout": {"chunk_s": %s, "window_s": %s, "stride_s": %s, "frame_hz": 25}}'
-        % (layout.chunk_s, layout.window_s, layout.stride_s)
-    )
+    (shards_dir / "build_config.json").write_text(json.dumps({"layout": layout.to_json()}))
     return entries
 
 

@@ -149,7 +149,9 @@ def test_event_rates_are_in_the_range_of_real_noxi(noxi_va_dir):
         for path in sorted(noxi_va_dir.glob("*/reference_labels.npz"))
     ])  # fmt: skip
     assert len(real) >= 5
-    synthetic = [generate_conversation(600, np.random.default_rng(s)).va_frames(FRAME_HZ) for s in range(4)]
+    synthetic = [
+        generate_conversation(600, np.random.default_rng(s)).va_frames(FRAME_HZ) for s in range(4)
+    ]
     pooled = _rates_per_talk_minute(np.concatenate(synthetic))
     low, high = real.min(axis=0), real.max(axis=0)
     assert ((pooled >= low) & (pooled <= high)).all(), f"synthetic {pooled}, real {low}..{high}"
@@ -182,11 +184,17 @@ def test_cues_precede_shifts_and_backchannels_but_not_holds():
 
 def test_precursor_is_visible_in_the_decoded_video(tmp_path):
     """The listener's face changes before a shift, but not during a pause within a turn."""
-    fps, conv = 25, generate_conversation(75, np.random.default_rng(4))
+    fps, conv = 25, generate_conversation(120, np.random.default_rng(5))
     videos = []
     for speaker in (0, 1):
         tracks = face_tracks(conv, speaker, fps, np.random.default_rng(speaker))
-        path = write_video(tmp_path / f"{speaker}.mp4", FaceRenderer(draw_look(np.random.default_rng(9)), 160, 120).frames(tracks), fps, 160, 120)
+        path = write_video(
+            tmp_path / f"{speaker}.mp4",
+            FaceRenderer(draw_look(np.random.default_rng(9)), 160, 120).frames(tracks),
+            fps,
+            160,
+            120,
+        )
         videos.append(np.stack([f for _, f in iter_timeline_frames(path, fps=fps, gray=True)]))
 
     def change(speaker: int, probe_s: float, reference_s: float) -> float:

@@ -46,6 +46,11 @@ def _full_build(root: str, out: str, queue) -> None:
 
 
 def _peak() -> dict:
+    """Peak resident memory of this process (VmHWM: unlike ru_maxrss it is not
+    inherited from the parent across exec, so the generator's memory does not count)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return {"peak_mb": int(line.split()[1]) / 1024}
     return {"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 

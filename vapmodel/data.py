@@ -199,9 +199,9 @@ def decode_chunks(urls: Iterable[str]) -> Iterator[Any]:
         yield decode_sample(sample)
 
 
-def worker_slot() -> tuple[int, int]:
-    """(this process's slot, number of slots) over DDP ranks × loader workers."""
-    rank, world, _, _ = wds.utils.pytorch_worker_info()
+def worker_slot(split_ranks: bool = True) -> tuple[int, int]:
+    """(this process's slot, number of slots) over DDP ranks × loader workers (or workers only)."""
+    rank, world, _, _ = wds.utils.pytorch_worker_info() if split_ranks else (0, 1, 0, 1)
     info = get_worker_info()
     worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
     return rank * workers + worker, world * workers
@@ -219,7 +219,9 @@ class WindowStream(IterableDataset):
 
     ``batches_per_rank`` set (training): shuffled, augmented, every rank yields exactly
     that many batches per epoch, cycling through its shards. ``None`` (validation,
-    evaluation): every window once, in order, the last batch may be short.
+    evaluation): every window once, in order, the last batch may be short; with
+    ``split_ranks=False`` every DDP rank reads all of it (validation: same numbers on
+    every rank, no rank left without batches).
     """
 
     def __init__(
@@ -232,6 +234,7 @@ class WindowStream(IterableDataset):
         seed: int = 0,
         swap_prob: float = 0.0,
         shuffle_size: int = 0,
+        split_ranks: bool = True,
     ) -> None:
         super().__init__()
         if not urls:
@@ -244,6 +247,7 @@ class WindowStream(IterableDataset):
         self.seed = seed
         self.swap_prob = swap_prob
         self.shuffle_size = shuffle_size
+        self.split_ranks = split_ranks
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -254,7 +258,7 @@ class WindowStream(IterableDataset):
         return self.batches_per_rank is not None
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        slot, n_slots = worker_slot()
+        slot, n_slots = worker_slot(self.split_ranks or self.training)
         windows = self._training_windows(slot, n_slots) if self.training else self._eval_windows(slot, n_slots)
         batches = wds.batched(self.batch_size, collation_fn=collate_windows, partial=not self.training)(windows)
         if self.training:

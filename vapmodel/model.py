@@ -228,7 +228,7 @@ def configure_finetuning(model: MMVAP) -> MMVAP:
     if mode == "lora":
         from vapmodel.lora import apply_lora
 
-        model.backbone = apply_lora(model.backbone, r=model.config.lora_r, alpha=model.config.lora_alpha)
+        apply_lora(model, r=model.config.lora_r, alpha=model.config.lora_alpha, report=False)
     else:
         model.backbone.requires_grad_(mode == "full")
     for name in model.head_modules():

@@ -20,8 +20,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for the corpus, the inventory, the shards and the splits")  # fmt: skip
     parser.add_argument("--sessions", type=positive_int, default=4,
                         help="synthetic sessions (at least 3 for train/val/test splits)")  # fmt: skip
-    parser.add_argument("--minutes", type=positive_float, default=1.0, help="length of each session")
-    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of corpus and splits")
+    parser.add_argument(
+        "--minutes", type=positive_float, default=1.0, help="length of each session"
+    )
+    parser.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of corpus and splits"
+    )
     parser.add_argument("-j", "--jobs", type=positive_int, default=1,
                         help="sessions built in parallel")  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="reuse a folder that is not empty")

@@ -10,8 +10,12 @@ from vapdata.cliutil import CommandError, non_negative_int, positive_float, posi
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder to write the corpus to")
-    parser.add_argument("--sessions", type=positive_int, default=4, help="number of sessions (<= 84)")
-    parser.add_argument("--minutes", type=positive_float, default=2.0, help="length of each session")
+    parser.add_argument(
+        "--sessions", type=positive_int, default=4, help="number of sessions (<= 84)"
+    )
+    parser.add_argument(
+        "--minutes", type=positive_float, default=2.0, help="length of each session"
+    )
     parser.add_argument(
         "--layout", choices=("A", "B", "C"), default="A",
         help="A: NOVA database, B: MultiMediate release, C: third-party turn-taking layout",
@@ -31,9 +35,7 @@ def check_out_dir(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise CommandError(f"--out {out} is a file; give a folder")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise CommandError(
-            f"--out {out} is not empty; choose a new folder or pass --overwrite"
-        )
+        raise CommandError(f"--out {out} is not empty; choose a new folder or pass --overwrite")
 
 
 def run(args: argparse.Namespace) -> int:

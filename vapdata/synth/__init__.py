@@ -76,7 +76,9 @@ class SyntheticSession:
 def synthesize_session(seed: int, index: int, config: SynthConfig) -> SyntheticSession:
     """Generate the conversation and audio of session ``index`` of corpus ``seed``."""
     conv_seq, voice_seq, audio_seq, face_a, face_b = np.random.SeedSequence([seed, index]).spawn(5)
-    conversation = generate_conversation(config.minutes * 60.0, np.random.default_rng(conv_seq), config.style)
+    conversation = generate_conversation(
+        config.minutes * 60.0, np.random.default_rng(conv_seq), config.style
+    )
     rng = np.random.default_rng(voice_seq)
     voices = (draw_voice(rng, rng.random() < 0.5), draw_voice(rng, rng.random() < 0.5))
     looks = (draw_look(rng), draw_look(rng))
@@ -106,9 +108,13 @@ def write_session(
     skip_media = plan.drop == "media"
     for speaker, role in enumerate(ROLES):
         if not skip_media:
-            write_wav(folder / audio_name.format(role=role), session.audio[:, speaker], config.sample_rate)
+            write_wav(
+                folder / audio_name.format(role=role), session.audio[:, speaker], config.sample_rate
+            )
         if video_name and not skip_media and plan.drop != video_name.format(role=role):
-            write_face_video(folder / video_name.format(role=role), session, speaker, plan.fps, config)
+            write_face_video(
+                folder / video_name.format(role=role), session, speaker, plan.fps, config
+            )
     if layout == "A":
         write_annotations_a(folder, session.conversation)
     elif layout == "B":

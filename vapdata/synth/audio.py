@@ -117,7 +117,9 @@ def _pitch_track(utterance: Utterance, voice: Voice, start: int, n: int) -> np.n
     return voice.f0_hz * (1.08 - 0.16 * progress) * accents
 
 
-def render_speech(conv: Conversation, speaker: int, voice: Voice, rng: np.random.Generator) -> np.ndarray:
+def render_speech(
+    conv: Conversation, speaker: int, voice: Voice, rng: np.random.Generator
+) -> np.ndarray:
     """Clean speech of one speaker over the whole session at SYNTH_RATE, float64."""
     out = np.zeros(int(np.ceil(conv.duration * SYNTH_RATE)) + 1)
     for utterance in conv.speech_of(speaker):
@@ -138,7 +140,9 @@ def _scale_active(signal: np.ndarray, level_dbfs: float) -> np.ndarray:
     return signal * (10 ** (level_dbfs / 20.0) / rms)
 
 
-def render_breaths(conv: Conversation, speaker: int, level_dbfs: float, rng: np.random.Generator) -> np.ndarray:
+def render_breaths(
+    conv: Conversation, speaker: int, level_dbfs: float, rng: np.random.Generator
+) -> np.ndarray:
     """Breath noise (band 300-2500 Hz, rising then falling) of one speaker at SYNTH_RATE."""
     out = np.zeros(int(np.ceil(conv.duration * SYNTH_RATE)) + 1)
     for breath in (b for b in conv.breaths if b.speaker == speaker):

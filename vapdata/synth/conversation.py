@@ -43,7 +43,7 @@ class TurnTakingStyle:
     shift_offset_sd_s: float = 0.35
     shift_offset_range_s: tuple[float, float] = (-0.6, 1.2)
     backchannel_per_ipu: float = 0.5  # chance that the listener backchannels in an IPU
-    backchannel_syllables: tuple[int, int] = (1, 2)
+    backchannel_syllables: tuple[int, int] = (1, 3)
     syllable_range_s: tuple[float, float] = (0.13, 0.26)
     syllable_gap_s: float = 0.03  # largest gap between syllables of one IPU
     breath_chance: float = 0.35  # chance of an audible breath before an IPU after a pause
@@ -160,7 +160,9 @@ class Conversation:
         }
 
 
-def _lognormal(rng: np.random.Generator, median: float, sigma: float, lo: float, hi: float) -> float:
+def _lognormal(
+    rng: np.random.Generator, median: float, sigma: float, lo: float, hi: float
+) -> float:
     return float(np.clip(median * np.exp(sigma * rng.standard_normal()), lo, hi))
 
 
@@ -236,7 +238,9 @@ class _Builder:
         nod_start = onset - self.rng.uniform(*s.nod_lead_s)
         if nod_start < self.listener_busy_until[listener]:
             return
-        n_syllables = int(self.rng.integers(s.backchannel_syllables[0], s.backchannel_syllables[1] + 1))
+        n_syllables = int(
+            self.rng.integers(s.backchannel_syllables[0], s.backchannel_syllables[1] + 1)
+        )
         syllables = _syllables(self.rng, onset, 0.0, s)
         while len(syllables) < n_syllables:
             t = syllables[-1].end + 0.01

@@ -161,8 +161,13 @@ class FaceRenderer:
         mouth = tracks.mouth[i]
         self._ellipse(img, 0, 0.3, 0.14, 0.03 + 0.04 * mouth, tuple(skin * 0.75))  # lips
         self._ellipse(img, 0, 0.3, 0.11, 0.012 + 0.06 * mouth, (60, 25, 30))  # opening
-        return cv2.warpAffine(img, self._pose(tracks, i), (self.width, self.height),
-                              flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.warpAffine(
+            img,
+            self._pose(tracks, i),
+            (self.width, self.height),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
 
     def _pose(self, tracks: FaceTracks, i: int) -> np.ndarray:
         """Affine head pose: roll and drift, lift (up, foreshortened), nod (down)."""
@@ -181,7 +186,9 @@ class FaceRenderer:
             yield self.frame(tracks, i)
 
 
-def write_video(path: Path, frames: Iterator[np.ndarray], fps: int, width: int, height: int) -> Path:
+def write_video(
+    path: Path, frames: Iterator[np.ndarray], fps: int, width: int, height: int
+) -> Path:
     """Encode RGB frames as H.264/yuv420p MP4 at ``path`` (atomically, single-threaded)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")

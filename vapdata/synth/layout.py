@@ -31,7 +31,13 @@ import soundfile as sf
 
 from vapdata.annotations._files import atomic_write_bytes
 from vapdata.annotations.csv import write_nova_csv
-from vapdata.annotations.nova import Annotation, Label, SchemeType, annotation_filename, write_annotation
+from vapdata.annotations.nova import (
+    Annotation,
+    Label,
+    SchemeType,
+    annotation_filename,
+    write_annotation,
+)
 from vapdata.annotations.vadtxt import write_vad_txt
 from vapdata.synth.conversation import Conversation
 
@@ -72,11 +78,15 @@ class SessionPlan:
         if layout == "A":
             return root / f"{self.session_id}_{self.date.isoformat()}_{self.site}"
         if layout == "B":
-            return root / "noxi" / RELEASE_SPLITS[self.index % len(RELEASE_SPLITS)] / self.session_id
+            return (
+                root / "noxi" / RELEASE_SPLITS[self.index % len(RELEASE_SPLITS)] / self.session_id
+            )
         return root / f"{self.site}_{self.number - SITES[self.site][0] + 1:02d}"
 
 
-def plan_sessions(n: int, layout: str, fps_30_every: int = 3, drop_file: bool = True) -> list[SessionPlan]:
+def plan_sessions(
+    n: int, layout: str, fps_30_every: int = 3, drop_file: bool = True
+) -> list[SessionPlan]:
     """NoXi-like names, dates, languages and frame rates for ``n`` sessions.
 
     Every ``fps_30_every``-th session (the 2nd, 5th, ...) is filmed at 30 fps; with
@@ -152,7 +162,10 @@ def write_annotations_a(folder: Path, conv: Conversation) -> list[Path]:
     """The NOVA ground-truth annotations of both speakers (layout A)."""
     paths = []
     for speaker, role in enumerate(ROLES):
-        for annotation in (voiceactivity_annotation(conv, speaker), transcription_annotation(conv, speaker)):
+        for annotation in (
+            voiceactivity_annotation(conv, speaker),
+            transcription_annotation(conv, speaker),
+        ):
             name = annotation_filename(annotation.scheme, role, ANNOTATOR)
             paths.append(write_annotation(folder / name, annotation))
     return paths
@@ -161,10 +174,14 @@ def write_annotations_a(folder: Path, conv: Conversation) -> list[Path]:
 def write_annotations_b(folder: Path, conv: Conversation, language: str) -> list[Path]:
     """MultiMediate transcripts and the language label (layout B)."""
     paths = [
-        write_nova_csv(folder / f"{role}.audio.transcript.annotation.csv", transcription_annotation(conv, s))
+        write_nova_csv(
+            folder / f"{role}.audio.transcript.annotation.csv", transcription_annotation(conv, s)
+        )
         for s, role in enumerate(ROLES)
     ]
-    language_row = Annotation("language", SchemeType.FREE, rows=[Label(0.0, conv.duration, language, 1.0)])
+    language_row = Annotation(
+        "language", SchemeType.FREE, rows=[Label(0.0, conv.duration, language, 1.0)]
+    )
     paths.append(write_nova_csv(folder / "language.annotation.csv", language_row))
     return paths
 
@@ -176,7 +193,11 @@ def write_vad_lists_c(folder: Path, conv: Conversation, plan: SessionPlan) -> li
         name = f"vad_{role}.txt"
         if plan.drop == name:
             continue
-        paths.append(write_vad_txt(folder / name, conv.voice_segments(speaker), f"audio_{role}", conv.duration))
+        paths.append(
+            write_vad_txt(
+                folder / name, conv.voice_segments(speaker), f"audio_{role}", conv.duration
+            )
+        )
     return paths
 
 
@@ -209,7 +230,10 @@ def _with_fixed_zip_times(data: bytes) -> bytes:
     """The same zip archive with every member, and the workbook's save time, at FIXED_TIME."""
     stamp = FIXED_TIME.strftime("%Y-%m-%dT%H:%M:%SZ").encode()
     out = io.BytesIO()
-    with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as dst:
+    with (
+        zipfile.ZipFile(io.BytesIO(data)) as src,
+        zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as dst,
+    ):
         for info in src.infolist():
             member = zipfile.ZipInfo(info.filename, date_time=FIXED_TIME.timetuple()[:6])
             member.compress_type = zipfile.ZIP_DEFLATED
