@@ -272,7 +272,9 @@ def _atomic_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def make_trainer(run_dir: Path, config: Config, progress: bool = True, **overrides: Any) -> L.Trainer:
+def make_trainer(
+    run_dir: Path, config: Config, progress: bool = True, callbacks: list[L.Callback] = (), **overrides: Any
+) -> L.Trainer:
     """The Lightning trainer of a run: checkpoints, early stopping, CSV (+ TensorBoard) logs."""
     t = config.train
     loggers = [CSVLogger(run_dir / "logs", name="csv", version="")]
@@ -286,6 +288,7 @@ def make_trainer(run_dir: Path, config: Config, progress: bool = True, **overrid
         ModelCheckpoint(run_dir / "checkpoints", filename="best", monitor="val/loss", save_last=True),
         EarlyStopping(monitor="val/loss", patience=t.patience),
         ExportWeights(run_dir),
+        *callbacks,
     ]
     if progress:
         callbacks.append(TQDMProgressBar())
@@ -301,7 +304,7 @@ def make_trainer(run_dir: Path, config: Config, progress: bool = True, **overrid
 
 def train(
     config: Config, shards_dir: Path, run_dir: Path, backbone: Backbone | None = None,
-    resume: bool = False, progress: bool = True, **trainer_overrides: Any,
+    resume: bool = False, progress: bool = True, callbacks: list[L.Callback] = (), **trainer_overrides: Any,
 ) -> Path:
     """Train MM-VAP on the shards; ``resume`` continues the run in ``run_dir`` from its last checkpoint."""
     run_dir = Path(run_dir)
@@ -313,7 +316,7 @@ def train(
         raise FileNotFoundError(f"{ckpt} not found: nothing to resume in {run_dir}")
     if not resume and int(os.environ.get("RANK", "0")) == 0:
         write_run_files(run_dir, config, data, model)
-    trainer = make_trainer(run_dir, config, progress, **trainer_overrides)
+    trainer = make_trainer(run_dir, config, progress, callbacks, **trainer_overrides)
     trainer.fit(VAPModule(config, model, data), ckpt_path=str(ckpt) if resume else None)
     return run_dir
 

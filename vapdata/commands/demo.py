@@ -100,6 +100,10 @@ def splits(args: argparse.Namespace, shards: Path) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vapdata.splits import MIN_SESSIONS
+
+    if args.sessions < MIN_SESSIONS:
+        raise CommandError(f"--sessions {args.sessions}: splits need at least {MIN_SESSIONS}")
     check_out_dir(args.out, args.overwrite)
     corpus, shards = args.out / "corpus", args.out / "shards"
     _step(1, "vapdata synth: a synthetic NoXi-layout corpus")

@@ -11,7 +11,7 @@ events and cues. Everything is a pure function of the seed. See docs/synthetic.m
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -161,7 +161,7 @@ def synthesize_corpus(
         raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     if minutes <= 0:
         raise ValueError(f"minutes must be > 0, got {minutes}")
-    config = SynthConfig(**{**asdict_shallow(config or SynthConfig()), "minutes": minutes})
+    config = replace(config or SynthConfig(), minutes=minutes)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     plans = plan_sessions(sessions, layout, drop_file=drop_file)
@@ -183,8 +183,3 @@ def synthesize_corpus(
     }
     atomic_write_bytes(root / MANIFEST_FILE, json.dumps(manifest, indent=1).encode())
     return folders
-
-
-def asdict_shallow(config: SynthConfig) -> dict:
-    """The fields of a config as a dict, nested dataclasses kept as objects."""
-    return {name: getattr(config, name) for name in config.__dataclass_fields__}
