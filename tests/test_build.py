@@ -214,15 +214,26 @@ def test_av_shift_is_applied_to_the_video_only_when_asked(tmp_path):
     assert result.report["av_shift_frames"] == [0, 0]
 
 
-def test_rolling_buffer_keeps_memory_to_one_request():
+def test_rolling_buffer_returns_the_requested_items_from_one_fixed_array():
     blocks = (np.arange(i, i + 7) for i in range(0, 70, 7))
-    buffer = RollingBuffer(blocks)
-    assert buffer.take(0, 10).tolist() == list(range(10))
-    assert buffer.take(5, 12).tolist() == list(range(5, 12))
-    assert buffer.end - buffer.start <= 7 + 7  # held: the request plus one block
+    buffer = RollingBuffer(blocks, capacity=10, dtype=np.int64)
+    storage = buffer.take(0, 10)
+    assert storage.tolist() == list(range(10))
+    assert buffer.take(5, 12).tolist() == list(range(5, 12))  # overlapping request
+    assert buffer.take(8, 18).tolist() == list(range(8, 18))
+    assert np.shares_memory(buffer.take(9, 19), storage)  # never reallocated
+    assert buffer.take(40, 43).tolist() == [40, 41, 42]  # a jump skips items unseen
     assert buffer.take(65, 75).tolist() == [65, 66, 67, 68, 69, 0, 0, 0, 0, 0]
     with pytest.raises(ValueError):
         buffer.take(0, 3)
+    with pytest.raises(ValueError):
+        buffer.take(70, 81)  # more than the capacity
+
+
+def test_rolling_buffer_splits_blocks_larger_than_its_capacity():
+    buffer = RollingBuffer([np.arange(25.0)], capacity=4)
+    assert [buffer.take(s, s + 4).tolist() for s in (0, 3, 10)] == [
+        [0, 1, 2, 3], [3, 4, 5, 6], [10, 11, 12, 13]]
 
 
 # --- orchestration ------------------------------------------------------------------

@@ -71,12 +71,17 @@ def write_test_shards(
 ) -> list[IndexEntry]:
     """Shards + index of random sessions {id: (n_frames, language)}, one shard per session.
 
-    Audio is noise here (the FLAC codec needs values in [-1, 1]); VA is random.
+    VA is random; audio is noise that is louder while a speaker speaks and each face's
+    brightness follows its VA (plus per-frame jitter), so a model can learn from both.
     """
     entries = []
     for offset, (session, (n_frames, language)) in enumerate(sorted(sessions.items())):
+        rng = np.random.default_rng(seed + offset)
         arrays = session_arrays(n_frames, seed + offset)
-        arrays["audio"] = np.random.default_rng(seed + offset).uniform(-0.5, 0.5, arrays["audio"].shape).astype(np.float32)
+        loudness = np.repeat(0.05 + 0.4 * arrays["va"].T, SPF, axis=1)
+        arrays["audio"] = (rng.uniform(-1, 1, loudness.shape) * loudness).astype(np.float32)
+        brightness = 60 + 120 * arrays["va"].T + rng.integers(0, 40, arrays["va"].T.shape)
+        arrays["faces"] = np.broadcast_to(brightness[..., None, None], (2, n_frames, 112, 112)).astype(np.uint8)
         slug = session.replace("/", "-")
         writer = SessionShardWriter(shards_dir, slug)
         spans = layout.chunks(n_frames)

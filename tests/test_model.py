@@ -164,3 +164,49 @@ def test_heads_stay_trainable_and_get_gradients_in_frozen_mode() -> None:
 def test_full_finetuning_trains_the_backbone() -> None:
     model = make_model(finetune="full")
     assert all(p.requires_grad for p in model.backbone.parameters())
+
+
+TALKNET_MFCC_LOOKAHEAD = pytest.mark.xfail(
+    strict=True,
+    reason="TalkNet's last MFCC window of frame t reaches 15 ms into frame t+1 (vapmodel/backbones/talknet.py)",
+)
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param("talknet", marks=TALKNET_MFCC_LOOKAHEAD), "whisper_flamingo", "cpc_resnet"]
+)
+def test_real_tiny_backbones_build_run_and_stay_causal(name: str) -> None:
+    from vapmodel.config import load_config
+    from vapmodel.model import build_model
+
+    config = load_config("tiny", [f"backbone.name={name}", "model.finetune=frozen"])
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    audio, faces = random_inputs(batch=1, frames=12)
+    out = model.predict(audio, faces)
+    assert out.vap_logits.shape == (1, 12, 256)
+    faces2 = faces.clone()
+    faces2[:, :, 8:] = 0
+    audio2 = audio.clone()
+    audio2[..., 8 * SAMPLES_PER_FRAME :] = 0
+    after = model.predict(audio2, faces2)
+    torch.testing.assert_close(after.vap_logits[:, :8], out.vap_logits[:, :8])
+
+
+def test_lora_trains_adapters_and_every_added_layer() -> None:
+    from vapmodel.config import load_config
+    from vapmodel.model import build_model
+
+    config = load_config("tiny", ["model.finetune=lora"])
+    torch.manual_seed(0)
+    model = build_model(config).train()
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    assert any("lora_" in n for n in trainable)
+    assert not any(n.startswith("backbone.") and "lora_" not in n for n in trainable)
+    with_weights = {name for name in model.head_modules() if any(True for _ in getattr(model, name).parameters())}
+    assert {n.split(".")[0] for n in trainable} >= with_weights
+    audio, faces = random_inputs(batch=1, frames=10)
+    va = torch.randint(0, 2, (1, 10 + model.codec.horizon_frames, 2)).float()
+    compute_losses(model.predict(audio, faces), va, model.codec, LossConfig())["loss"].backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing

@@ -74,6 +74,11 @@ def test_linear_schedule_warms_up_then_decays_to_zero() -> None:
     assert all(a >= b for a, b in zip(factors[2:], factors[3:]))
 
 
+def seeded_backbone() -> FrameConvBackbone:
+    torch.manual_seed(0)  # the test backbone is built outside train(), before its seeding
+    return FrameConvBackbone()
+
+
 class StopAfterFirstEpoch(L.Callback):
     def on_train_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
         trainer.should_stop = True
@@ -81,13 +86,13 @@ class StopAfterFirstEpoch(L.Callback):
 
 def test_run_files_and_resume_give_the_same_state(shards: Path, tmp_path: Path) -> None:
     config = config_for()
-    straight = train(config, shards, tmp_path / "straight", FrameConvBackbone(), progress=False)
+    straight = train(config, shards, tmp_path / "straight", seeded_backbone(), progress=False)
     for name in ("config.yaml", "run.json", "best.safetensors", "last.safetensors", "checkpoints/last.ckpt"):
         assert (straight / name).is_file(), name
-    assert (straight / "logs" / "csv" / "metrics.csv").read_text().count("\n") > 2
+    assert (straight / "logs" / "csv" / "version_0" / "metrics.csv").read_text().count("\n") > 2
 
     interrupted = tmp_path / "interrupted"
-    train(config, shards, interrupted, FrameConvBackbone(), progress=False, callbacks=[StopAfterFirstEpoch()])
+    train(config, shards, interrupted, seeded_backbone(), progress=False, callbacks=[StopAfterFirstEpoch()])
     first_epoch = load_file(interrupted / "last.safetensors")
     train(config, shards, interrupted, FrameConvBackbone(), resume=True, progress=False)
     resumed, reference = load_file(interrupted / "last.safetensors"), load_file(straight / "last.safetensors")

@@ -69,7 +69,6 @@ from vapdata.shards import (
 
 REPORT_NAME = "build_report.json"
 CONFIG_NAME = "build_config.json"
-FACE_BLOCK = 125  # face frames per block handed to the rolling buffer (5 s)
 
 
 @dataclass(frozen=True)
@@ -212,17 +211,30 @@ class MediaSources:
 
 
 class RollingBuffer:
-    """A window over a stream of array blocks (axis 0), pulled on demand, old data dropped.
+    """A window over a stream of array blocks (axis 0), pulled on demand, in one fixed array.
 
-    ``take(start, end)`` returns items [start, end) of the stream; items before ``start``
-    are forgotten, so memory is one request plus one block. Past the end of the stream
-    the result is padded with ``fill``.
+    ``take(start, end)`` returns items [start, end) of the stream (``end - start`` at most
+    ``capacity``); items before ``start`` are forgotten. The items live in one array of
+    ``capacity`` items allocated up front and reused, so memory is the capacity plus the
+    unused part of one block, whatever the stream length, and nothing is reallocated per
+    request. The result is a view into that array, valid until the next ``take``. Past
+    the end of the stream it is padded with ``fill``.
     """
 
-    def __init__(self, blocks: Iterable[np.ndarray], fill: Any = 0) -> None:
+    def __init__(
+        self,
+        blocks: Iterable[np.ndarray],
+        capacity: int,
+        item_shape: tuple[int, ...] = (),
+        dtype: Any = np.float32,
+        fill: Any = 0,
+    ) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1 item, got {capacity}")
         self._blocks = iter(blocks)
-        self._data: np.ndarray | None = None
-        self._parts: list[np.ndarray] = []
+        self._data = np.empty((capacity, *item_shape), dtype)
+        self._pending: np.ndarray | None = None  # the part of a block that did not fit yet
+        self.capacity = capacity
         self.start = 0  # stream index of the first item held
         self.end = 0  # stream index after the last item held
         self.fill = fill
@@ -231,55 +243,94 @@ class RollingBuffer:
     def take(self, start: int, end: int) -> np.ndarray:
         if start < self.start:
             raise ValueError(f"items before {self.start} were already dropped (asked {start})")
-        while self.end < end and not self.exhausted:
-            block = next(self._blocks, None)
-            if block is None:
-                self.exhausted = True
-            elif len(block):
-                self._parts.append(np.asarray(block))
-                self.end += len(block)
-        held = self._held()
-        held = held[min(start, self.end) - self.start :]
-        self.start = min(start, self.end)
-        self._data, self._parts = held, []
-        out = held[: end - start]
-        if len(out) < end - start:
-            pad = np.full((end - start - len(out), *held.shape[1:]), self.fill, held.dtype)
-            out = np.concatenate([out, pad])
+        if end - start > self.capacity:
+            raise ValueError(f"asked {end - start} items, the buffer holds {self.capacity}")
+        self._drop_before(start)
+        while self.end < end and self._pull():
+            pass
+        held = max(0, min(end, self.end) - start)
+        out = self._data[: end - start]
+        out[held:] = self.fill
         return out
 
     def drain(self) -> None:
         """Consume the rest of the stream without keeping it (so its statistics are final)."""
+        self._pending = None
         for _ in self._blocks:
             pass
         self.exhausted = True
 
-    def _held(self) -> np.ndarray:
-        parts = ([self._data] if self._data is not None else []) + self._parts
-        if not parts:
-            return np.zeros(0, np.float32)
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+    def _drop_before(self, start: int) -> None:
+        """Forget items before ``start``: move the kept ones to the front of the array."""
+        keep = max(0, self.end - start)
+        shift = start - self.start
+        # pieces of at most ``shift`` items never overlap their destination
+        for offset in range(0, keep, max(shift, 1)):
+            size = min(shift, keep - offset)
+            self._data[offset : offset + size] = self._data[shift + offset : shift + offset + size]
+        if start > self.end:
+            self._skip_to(start)
+        self.start = start
+
+    def _skip_to(self, start: int) -> None:
+        """Pull and discard the stream up to item ``start`` (nothing is held)."""
+        while self.end < start:
+            block = self._next_block()
+            if block is None:  # exhausted: everything from here on is padding
+                self.end = start
+                return
+            used = min(len(block), start - self.end)
+            self._pending = block[used:] if used < len(block) else None
+            self.end += used
+
+    def _pull(self) -> bool:
+        """Append (part of) the next block; False once the stream is exhausted."""
+        block = self._next_block()
+        if block is None:
+            return False
+        position = self.end - self.start
+        room = self.capacity - position
+        self._data[position : position + min(room, len(block))] = block[:room]
+        self._pending = block[room:] if len(block) > room else None
+        self.end += min(room, len(block))
+        return True
+
+    def _next_block(self) -> np.ndarray | None:
+        if self._pending is not None:
+            block, self._pending = self._pending, None
+            return block
+        while not self.exhausted:
+            block = next(self._blocks, None)
+            if block is None:
+                self.exhausted = True
+            elif len(block):
+                return np.asarray(block)
+        return None
+
+
+FACE_ROW = 1 + CROP_SIZE * CROP_SIZE  # one packed face frame: [present, crop pixels...]
 
 
 class FaceBuffer:
     """Rolling crops and face-present flags of one speaker on the timeline."""
 
-    def __init__(self, source: FaceSource | None, n_frames: int, absent_before: int = 0) -> None:
+    def __init__(
+        self, source: FaceSource | None, capacity: int, absent_before: int = 0
+    ) -> None:
         self.source = source
-        self.n_frames = n_frames
         self.absent_before = absent_before
-        blocks = _face_blocks(source) if source is not None else iter(())
-        self._buffer = RollingBuffer(blocks, fill=0)
+        blocks = _face_rows(source) if source is not None else iter(())
+        self._buffer = RollingBuffer(blocks, capacity, (FACE_ROW,), np.uint8, fill=0)
 
     def take(self, start: int, end: int) -> tuple[np.ndarray, np.ndarray]:
-        """(crops (n, 112, 112) uint8, present (n,) bool) for frames [start, end)."""
+        """(crops (n, 112, 112) uint8, present (n,) bool) for frames [start, end).
+
+        The crops are a view into the buffer, valid until the next ``take``.
+        """
         packed = self._buffer.take(start, end)
-        if packed.ndim != 2 or not len(packed):
-            crops = np.full((end - start, CROP_SIZE, CROP_SIZE), NO_FACE_GREY, np.uint8)
-            return crops, np.zeros(end - start, bool)
         present = packed[:, 0].astype(bool)
         present[: max(0, self.absent_before - start)] = False
-        crops = packed[:, 1:].reshape(-1, CROP_SIZE, CROP_SIZE).copy()
+        crops = packed[:, 1:].reshape(-1, CROP_SIZE, CROP_SIZE)
         crops[~present] = NO_FACE_GREY
         return crops, present
 
@@ -301,19 +352,13 @@ def _as_dict(value: Any) -> dict:
     return asdict(value) if hasattr(value, "__dataclass_fields__") else dict(value)
 
 
-def _face_blocks(source: FaceSource) -> Iterator[np.ndarray]:
-    """Pack face frames into uint8 blocks of rows [present, crop pixels...]."""
-    rows: list[np.ndarray] = []
+def _face_rows(source: FaceSource) -> Iterator[np.ndarray]:
+    """Each face frame as a one-row uint8 block [present, crop pixels...]."""
     for face in source:
-        row = np.empty(1 + CROP_SIZE * CROP_SIZE, np.uint8)
-        row[0] = bool(face.present)
-        row[1:] = np.asarray(face.crop, np.uint8).reshape(-1)
-        rows.append(row)
-        if len(rows) == FACE_BLOCK:
-            yield np.stack(rows)
-            rows = []
-    if rows:
-        yield np.stack(rows)
+        row = np.empty((1, FACE_ROW), np.uint8)
+        row[0, 0] = bool(face.present)
+        row[0, 1:] = np.asarray(face.crop, np.uint8).reshape(-1)
+        yield row
 
 
 # --- one session ----------------------------------------------------------------------
@@ -346,12 +391,13 @@ def build_session(
     if timeline.n_frames == 0:
         raise SessionBuildError(f"no common span: stream durations {durations}")
     va = media.va(timeline.duration_s)
-    audio = [_audio_buffer(media, speaker) for speaker in (0, 1)]
-    faces = [FaceBuffer(media.faces(s, timeline.n_frames, 0.0), timeline.n_frames) for s in (0, 1)]
+    capacity = min(config.layout.chunk_frames, timeline.n_frames)  # frames held per stream
+    audio = [_audio_buffer(media, speaker, capacity) for speaker in (0, 1)]
+    faces = [FaceBuffer(media.faces(s, timeline.n_frames, 0.0), capacity) for s in (0, 1)]
     offsets = _probe_offsets(audio, faces, config.layout.chunk_frames, timeline.n_frames)
     shifts = [o.shift_frames if config.av_shift else 0 for o in offsets]
     if any(shifts):
-        timeline, faces = _apply_shifts(media, durations, shifts)
+        timeline, faces = _apply_shifts(media, durations, shifts, capacity)
     writer = SessionShardWriter(out_dir, session.slug, config.shard_bytes)
     try:
         spans = config.layout.chunks(timeline.n_frames)
@@ -359,9 +405,10 @@ def build_session(
         va_frames = _va_frames(va, timeline.n_frames)
         segments = va.to_json()
         bar = tqdm(spans, desc=session.id, unit="chunk", leave=False, disable=not progress)
-        for span in bar:
-            chunk = _read_chunk(session, span, audio, faces, va_frames, segments, static)
-            writer.write(encode_sample(chunk, config.codec))
+        for span in bar:  # no reference to a chunk outlives its encoding
+            writer.write(encode_sample(
+                _read_chunk(session, span, audio, faces, va_frames, segments, static), config.codec
+            ))
         for buffer, _ in audio:
             buffer.drain()  # read to the end so the level statistics cover the whole file
         face_stats = [f.stats() for f in faces]
@@ -410,9 +457,12 @@ def build_session(
     return SessionResult(entry, report)
 
 
-def _audio_buffer(media: SessionMedia, speaker: int) -> tuple[RollingBuffer, Callable[[], dict]]:
+def _audio_buffer(
+    media: SessionMedia, speaker: int, capacity_frames: int
+) -> tuple[RollingBuffer, Callable[[], dict]]:
     blocks, stats = media.audio_blocks(speaker)
-    return RollingBuffer(blocks, fill=0.0), stats
+    per_frame = SAMPLE_RATE // FRAME_HZ
+    return RollingBuffer(blocks, capacity_frames * per_frame, (), np.float32, fill=0.0), stats
 
 
 def _probe_offsets(
@@ -433,7 +483,7 @@ def _probe_offsets(
 
 
 def _apply_shifts(
-    media: SessionMedia, durations: dict[str, float], shifts: Sequence[int]
+    media: SessionMedia, durations: dict[str, float], shifts: Sequence[int], capacity: int
 ) -> tuple[Timeline, list[FaceBuffer]]:
     """Timeline and face streams with each video delayed by its shift (frames)."""
     shifted = dict(durations)
@@ -442,8 +492,8 @@ def _apply_shifts(
             shifted[f"video_{key}"] -= max(shift, 0) / FRAME_HZ
     timeline = common_timeline(shifted)
     faces = [
-        FaceBuffer(media.faces(s, timeline.n_frames, shifts[s] / FRAME_HZ), timeline.n_frames,
-                   absent_before=max(-shifts[s], 0))
+        FaceBuffer(media.faces(s, timeline.n_frames, shifts[s] / FRAME_HZ),
+                   min(capacity, max(timeline.n_frames, 1)), absent_before=max(-shifts[s], 0))
         for s in (0, 1)
     ]
     return timeline, faces
@@ -485,7 +535,7 @@ def _static_meta(session, config, va, offsets, shifts, media, timeline, n_chunks
 
 def _read_chunk(session, span: ChunkSpan, audio, faces, va_frames, segments, static) -> Chunk:
     first, last = span.sample_range(SAMPLE_RATE)
-    samples = np.stack([buffer.take(first, last) for buffer, _ in audio]).astype(np.float32)
+    samples = np.stack([buffer.take(first, last) for buffer, _ in audio])
     crops, present = zip(*(face.take(span.start_frame, span.end_frame) for face in faces))
     meta = {
         **static,

@@ -74,7 +74,6 @@ class DataConfig:
     corpora: list[str] = field(default_factory=list)  # empty: every corpus in the index
     languages: list[str] = field(default_factory=list)  # empty: every language
     fold: int = 0
-    feature_cache: bool = False  # cache backbone.features() next to the shards
 
 
 @dataclass

@@ -253,6 +253,12 @@ class WindowStream(IterableDataset):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
+    def __len__(self) -> int:
+        """Batches per epoch on this rank (training streams only; evaluation streams are unsized)."""
+        if not self.training:
+            raise TypeError("an evaluation stream has no length until it is read")
+        return self.batches_per_rank
+
     @property
     def training(self) -> bool:
         return self.batches_per_rank is not None

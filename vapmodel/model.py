@@ -17,6 +17,7 @@ also looks ahead within the context limit (the paper's non-causal setting).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -243,9 +244,23 @@ def build_model(config: Config, backbone: Backbone | None = None) -> MMVAP:
 
         options = dict(config.backbone.options)
         options.setdefault("causal", config.model.causal)
+        warn_if_random(config)
         backbone = build_backbone(config.backbone.name, **options)
     model = MMVAP(backbone, config.model, config.data.frame_hz, tuple(config.data.bin_times))
     return configure_finetuning(model)
+
+
+def warn_if_random(config: Config) -> None:
+    """Say so when a full-size backbone has no pretrained checkpoint: LoRA on random weights is no fine-tuning."""
+    options = config.backbone.options
+    pretrained = any(key.endswith("checkpoint") and value for key, value in options.items())
+    if options.get("size") != "tiny" and not pretrained:
+        warnings.warn(
+            f"backbone {config.backbone.name!r} has no pretrained checkpoint in backbone.options: it starts "
+            "from random weights" + (" and LoRA adapts random weights" if config.model.finetune == "lora" else "")
+            + "; pass --set backbone.options.<...>checkpoint=PATH (see docs/training.md)",
+            stacklevel=2,
+        )
 
 
 def count_parameters(model: nn.Module) -> dict[str, int]:

@@ -7,7 +7,8 @@ A run directory holds::
     RUN/best.safetensors     weights with the lowest validation loss
     RUN/last.safetensors     weights after the latest validation
     RUN/checkpoints/*.ckpt   Lightning state (optimizer, schedule, loops) for --resume
-    RUN/logs/                CSV and TensorBoard logs
+    RUN/train_done.json      written when training finished (epochs, steps, best validation loss)
+    RUN/logs/                CSV and TensorBoard logs (one version_N per start or resume)
 
 DDP: run the same command under ``torchrun --nproc_per_node N``; every rank reads its
 own share of the shards and yields the same number of batches (see vapmodel.data).
@@ -45,6 +46,7 @@ from vapmodel.evaluate import EVENT_TYPES, collect_samples, metric_report, predi
 from vapmodel.model import MMVAP, build_model, compute_losses, count_parameters
 
 RUN_FILES = ("config.yaml", "run.json")
+DONE_FILE = "train_done.json"  # written when training finished (cv uses it to resume fold by fold)
 
 
 class SelectionError(ValueError):
@@ -115,6 +117,7 @@ class VAPModule(L.LightningModule):
         self.config = config
         self.model = model
         self.data = data
+        self.start_epoch = 0  # set on resume: the loader is built before Lightning restores its epoch
 
     # ----------------------------------------------------------------- data
     def batches_per_rank(self) -> int:
@@ -130,7 +133,7 @@ class VAPModule(L.LightningModule):
             features_fn=self.model.input_features, batches_per_rank=self.batches_per_rank(),
             seed=self.config.train.seed, swap_prob=d.swap_prob, shuffle_size=d.shuffle_buffer,
         )
-        return make_loader(stream, d.num_workers, epoch_fn=lambda: self.current_epoch)
+        return make_loader(stream, d.num_workers, epoch_fn=lambda: max(self.current_epoch, self.start_epoch))
 
     def val_dataloader(self):
         d = self.config.data
@@ -277,11 +280,11 @@ def make_trainer(
 ) -> L.Trainer:
     """The Lightning trainer of a run: checkpoints, early stopping, CSV (+ TensorBoard) logs."""
     t = config.train
-    loggers = [CSVLogger(run_dir / "logs", name="csv", version="")]
+    loggers = [CSVLogger(run_dir / "logs", name="csv")]  # version_0, version_1 after a resume
     try:
         from lightning.pytorch.loggers import TensorBoardLogger
 
-        loggers.append(TensorBoardLogger(run_dir / "logs", name="tensorboard", version=""))
+        loggers.append(TensorBoardLogger(run_dir / "logs", name="tensorboard"))
     except ModuleNotFoundError:  # tensorboard is optional
         pass
     callbacks = [
@@ -317,8 +320,23 @@ def train(
     if not resume and int(os.environ.get("RANK", "0")) == 0:
         write_run_files(run_dir, config, data, model)
     trainer = make_trainer(run_dir, config, progress, callbacks, **trainer_overrides)
-    trainer.fit(VAPModule(config, model, data), ckpt_path=str(ckpt) if resume else None)
+    module = VAPModule(config, model, data)
+    if resume:
+        module.start_epoch = epochs_done(ckpt)
+    trainer.fit(module, ckpt_path=str(ckpt) if resume else None)
+    if trainer.is_global_zero:
+        done = {"epochs": trainer.current_epoch, "steps": trainer.global_step,
+                "best_val_loss": trainer.checkpoint_callback.best_model_score.item()
+                if trainer.checkpoint_callback.best_model_score is not None else None,
+                "stopped_early": trainer.current_epoch < config.train.epochs}  # fmt: skip
+        _atomic_text(run_dir / DONE_FILE, json.dumps(done, indent=2) + "\n")
     return run_dir
+
+
+def epochs_done(ckpt: Path) -> int:
+    """Training epochs a Lightning checkpoint has finished (the epoch a resume starts with)."""
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    return int(state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"])
 
 
 def load_run(run_dir: Path, weights: str = "best", backbone: Backbone | None = None) -> tuple[MMVAP, Config, dict]:

@@ -2,7 +2,8 @@
 # keeps its CPC encoder frozen.
 backbone:
   name: cpc_resnet
-  options: {}
+  # VAP's CPC checkpoint and torchvision's r3d_18 Kinetics weights
+  options: {cpc_checkpoint: null, r3d_checkpoint: null}
 model:
   dim: 256
   layers: 3

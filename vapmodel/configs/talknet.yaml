@@ -2,7 +2,9 @@
 # LoRA r = alpha = 16 on the backbone; inter-speaker attention and heads trained in full.
 backbone:
   name: talknet
-  options: {}
+  # pretrain_TalkSet.model of TaoRuijie/TalkNet-ASD; without it the backbone is random
+  # (set it with --set backbone.options.checkpoint=PATH)
+  options: {checkpoint: null}
 model:
   dim: 256
   layers: 3

@@ -2,7 +2,8 @@
 # AV-HuBERT weights carry a non-commercial licence.
 backbone:
   name: whisper_flamingo
-  options: {size: small}
+  # Whisper small + AV-HuBERT large; pass the checkpoints with --set backbone.options.KEY=PATH
+  options: {whisper_size: small, whisper_checkpoint: null, avhubert_checkpoint: null, flamingo_checkpoint: null}
 model:
   dim: 256
   layers: 3
