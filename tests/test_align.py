@@ -65,3 +65,10 @@ def test_audio_energy_has_one_value_per_frame():
     audio[640 * 3 : 640 * 4] = 0.5
     energy = audio_energy(audio)
     assert energy.shape == (10,) and int(np.argmax(energy)) == 3
+
+
+def test_a_still_picture_gives_an_unreliable_offset_instead_of_an_error():
+    still = np.zeros(500, np.float32)  # a frozen video: no mouth activity at all
+    energy = np.random.default_rng(0).normal(size=500).astype(np.float32)
+    estimate = estimate_av_offset(still, energy)
+    assert not estimate.reliable and estimate.shift_frames == 0

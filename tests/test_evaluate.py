@@ -122,6 +122,10 @@ def test_train_and_evaluate_commands_end_to_end(tmp_path: Path) -> None:
     report = json.loads(out.read_text())
     assert set(EVENT_TYPES) <= set(report) and report["meta"]["causal"] is True
     assert report["meta"]["split"] == "test" and out.with_suffix(".md").is_file()
+    png = tmp_path / "plot.png"
+    plot = ["plot", "--checkpoint", str(run), "--shards", str(shards), "--session", "synth/a", "--out", str(png)]
+    assert main(plot) == 0 and png.read_bytes()[:4] == b"\x89PNG"
+    assert main([*plot[:6], "synth/nope", *plot[7:]]) == 2
 
 
 def fake_report(f1: float, lang_f1: dict[str, float]) -> dict:

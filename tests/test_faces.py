@@ -177,6 +177,16 @@ def test_crop_is_the_box_region_resized():
     assert (crop[:8] == MISSING_VALUE).all()  # above the frame: grey, not zero
 
 
+def test_a_large_crop_matches_an_area_resize_of_the_same_square():
+    rng = np.random.default_rng(0)
+    frame = cv2.GaussianBlur(rng.integers(0, 256, (1080, 1920), dtype=np.uint8), (0, 0), 6)
+    crop_box = (600.3, 150.8, 1262.1, 812.6)  # 662 px -> 660 (5 x 132) around the centre
+    crop = crop_square(frame, crop_box, 112)
+    direct = cv2.resize(frame[152:812, 601:1261], (112, 112), interpolation=cv2.INTER_AREA)
+    difference = np.abs(crop.astype(int) - direct)
+    assert difference.mean() < 0.5 and difference.max() <= 3
+
+
 def test_warning_on_low_coverage():
     low = FaceStats(
         n_frames=100, coverage=0.5, longest_gap_frames=40, detected_frames=50, interpolated_frames=0

@@ -9,7 +9,7 @@ import av
 import numpy as np
 import pytest
 
-from vapdata.media.video import VideoError, iter_timeline_frames, probe_video
+from vapdata.media.video import VideoError, gray_array, iter_timeline_frames, probe_video
 
 MS = Fraction(1, 1000)
 
@@ -167,3 +167,11 @@ def test_grid_clip_decodes_on_the_timeline(grid_dir):
     assert count == stream.stats.decoded == stream.stats.emitted
     assert abs(count - info.n_frames) <= 1
     assert stream.stats.dropped == stream.stats.repeated == 0
+
+
+@pytest.mark.parametrize("pixel_format", ["yuv420p", "yuvj420p", "nv12", "yuv444p", "rgb24"])
+def test_gray_frames_are_the_values_swscale_gives(pixel_format):
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (50, 66, 3), dtype=np.uint8)  # odd sizes: padded planes
+    frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format=pixel_format)
+    assert (gray_array(frame) == frame.to_ndarray(format="gray")).all()

@@ -155,6 +155,8 @@ def estimate_av_offset(
         return OffsetEstimate(0.0, 0.0, int(valid.sum()), False)
     lags = np.arange(-max_lag, max_lag + 1)
     scores = np.array([_lagged_correlation(motion, energy, valid, lag) for lag in lags])
+    if np.isnan(scores).all():  # a constant signal (a still picture, digital silence)
+        return OffsetEstimate(0.0, 0.0, int(valid.sum()), False)
     best = int(np.nanargmax(scores))
     offset = float(lags[best]) + _parabolic_peak(scores, best)
     peak = float(scores[best])

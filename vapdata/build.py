@@ -265,7 +265,7 @@ class RollingBuffer:
         keep = max(0, self.end - start)
         shift = start - self.start
         # pieces of at most ``shift`` items never overlap their destination
-        for offset in range(0, keep, max(shift, 1)):
+        for offset in range(0, keep if shift else 0, max(shift, 1)):
             size = min(shift, keep - offset)
             self._data[offset : offset + size] = self._data[shift + offset : shift + offset + size]
         if start > self.end:
@@ -405,10 +405,10 @@ def build_session(
         va_frames = _va_frames(va, timeline.n_frames)
         segments = va.to_json()
         bar = tqdm(spans, desc=session.id, unit="chunk", leave=False, disable=not progress)
-        for span in bar:  # no reference to a chunk outlives its encoding
-            writer.write(encode_sample(
-                _read_chunk(session, span, audio, faces, va_frames, segments, static), config.codec
-            ))
+        arrays = ChunkArrays(capacity)
+        for span in bar:
+            chunk = _read_chunk(session, span, audio, faces, arrays, va_frames, segments, static)
+            writer.write(encode_sample(chunk, config.codec))
         for buffer, _ in audio:
             buffer.drain()  # read to the end so the level statistics cover the whole file
         face_stats = [f.stats() for f in faces]
@@ -533,10 +533,30 @@ def _static_meta(session, config, va, offsets, shifts, media, timeline, n_chunks
     }
 
 
-def _read_chunk(session, span: ChunkSpan, audio, faces, va_frames, segments, static) -> Chunk:
+class ChunkArrays:
+    """The audio and face arrays of the chunk being encoded, allocated once per session.
+
+    Every chunk is copied into (a view of) the same arrays, so building a chunk
+    allocates nothing large and the heap does not fragment chunk after chunk.
+    """
+
+    def __init__(self, capacity_frames: int) -> None:
+        per_frame = SAMPLE_RATE // FRAME_HZ
+        self.audio = np.empty((2, capacity_frames * per_frame), np.float32)
+        self.faces = np.empty((2, capacity_frames, CROP_SIZE, CROP_SIZE), np.uint8)
+
+    def fill(self, audio: Sequence[np.ndarray], faces: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Both speakers' streams as (2, ...) views of the arrays."""
+        samples = np.stack(audio, out=self.audio[:, : len(audio[0])])
+        crops = np.stack(faces, out=self.faces[:, : len(faces[0])])
+        return samples, crops
+
+
+def _read_chunk(session, span: ChunkSpan, audio, faces, arrays: ChunkArrays, va_frames, segments,
+                static) -> Chunk:
     first, last = span.sample_range(SAMPLE_RATE)
-    samples = np.stack([buffer.take(first, last) for buffer, _ in audio])
     crops, present = zip(*(face.take(span.start_frame, span.end_frame) for face in faces))
+    samples, crops = arrays.fill([buffer.take(first, last) for buffer, _ in audio], crops)
     meta = {
         **static,
         "chunk_index": span.index,
@@ -548,7 +568,7 @@ def _read_chunk(session, span: ChunkSpan, audio, faces, va_frames, segments, sta
     return Chunk(
         key=sample_key(session.slug, span.index),
         audio=samples,
-        faces=np.stack(crops),
+        faces=crops,
         mask=np.stack(present, axis=1),
         va=va_frames[span.start_frame : span.end_frame],
         va_segments=_segments_in(segments, span.start_s, span.end_s),

@@ -332,8 +332,3 @@ def make_loader(
         stream, epoch_fn=epoch_fn, num_workers=workers, pin_memory=torch.cuda.is_available(),
         prefetch_factor=2 if workers else None,
     )
-
-
-def shard_path(shards_dir: Path, name: str) -> str:
-    """Path of a shard listed in the index, as a string for webdataset."""
-    return str(Path(shards_dir) / name)

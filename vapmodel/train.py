@@ -29,6 +29,7 @@ import torch
 import yaml
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, TQDMProgressBar
 from lightning.pytorch.loggers import CSVLogger
+from lightning.pytorch.strategies import DDPStrategy
 from safetensors.torch import load_model, save_model
 
 from vapdata.index import IndexEntry, read_index
@@ -247,7 +248,9 @@ def device_settings() -> dict[str, Any]:
     """Trainer devices/nodes/strategy; under torchrun the world comes from its environment."""
     if "LOCAL_WORLD_SIZE" in os.environ and int(os.environ.get("WORLD_SIZE", "1")) > 1:
         local = int(os.environ["LOCAL_WORLD_SIZE"])
-        return {"devices": local, "num_nodes": int(os.environ["WORLD_SIZE"]) // local, "strategy": "ddp"}
+        # backbones carry heads MM-VAP does not use (TalkNet's ASD heads): let DDP skip them
+        strategy = DDPStrategy(find_unused_parameters=True)
+        return {"devices": local, "num_nodes": int(os.environ["WORLD_SIZE"]) // local, "strategy": strategy}
     return {"devices": 1, "strategy": "auto"}
 
 

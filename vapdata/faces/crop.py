@@ -37,10 +37,17 @@ def blank_crop(size: int = 112) -> np.ndarray:
 def crop_square(
     frame: np.ndarray, crop_box: tuple[float, float, float, float], size: int = 112
 ) -> np.ndarray:
-    """Cut ``crop_box`` out of a gray frame (grey outside it) and resize to ``size``."""
-    x0, y0, x1, _ = crop_box
-    side = max(1, round(x1 - x0))
-    left, top = round(x0), round(y0)
+    """Cut ``crop_box`` out of a gray frame (grey outside it) and resize to ``size``.
+
+    A large crop is first area-averaged by a whole factor (OpenCV's fast path; the side
+    is rounded to a multiple of it, around the same centre), then area-resized from
+    less than twice ``size``: several times cheaper on 1080p video than one
+    fractional area resize, with the same anti-aliasing.
+    """
+    x0, y0, x1, y1 = crop_box
+    factor = max(1, round(x1 - x0) // size)
+    side = max(1, round((x1 - x0) / factor)) * factor
+    left, top = round((x0 + x1 - side) / 2), round((y0 + y1 - side) / 2)
     height, width = frame.shape[:2]
     inner = frame[max(top, 0) : min(top + side, height), max(left, 0) : min(left + side, width)]
     if inner.size == 0:
@@ -55,5 +62,14 @@ def crop_square(
             cv2.BORDER_CONSTANT,
             value=MISSING_VALUE,
         )
-    interpolation = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
+    if factor > 1:
+        inner = shrink_by(inner, factor)
+    interpolation = cv2.INTER_AREA if inner.shape[0] > size else cv2.INTER_LINEAR
     return cv2.resize(inner, (size, size), interpolation=interpolation)
+
+
+def shrink_by(image: np.ndarray, factor: int) -> np.ndarray:
+    """Area-average ``image`` by the whole ``factor`` (rows/columns past a multiple dropped)."""
+    height, width = image.shape[0] // factor, image.shape[1] // factor
+    whole = image[: height * factor, : width * factor]
+    return cv2.resize(whole, (width, height), interpolation=cv2.INTER_AREA)

@@ -2,8 +2,10 @@
 
 Every detector takes a grayscale uint8 frame at full resolution and returns an
 ``(N, 5)`` float array of ``x0, y0, x1, y1, score`` in full-frame pixels. Detection runs
-on a copy downscaled so its long side is at most ``long_side`` pixels (never upscaled):
-face boxes of a talking-head video are large, and a 1080p frame costs ~30x more.
+on a copy area-averaged by the whole factor that brings its long side closest to, and not
+below, ``long_side`` pixels (never upscaled; 1080p -> 320x180): face boxes of a
+talking-head video are large, and a 1080p frame costs ~30x more. Whole factors use
+OpenCV's fast area path, several times cheaper than a fractional one.
 
 Add your own by subclassing :class:`FaceDetector` and either passing an instance to
 ``iter_face_crops(detector=...)`` or registering it with :func:`register_detector`.
@@ -19,6 +21,8 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+from vapdata.faces.crop import shrink_by
 
 NO_BOXES = np.zeros((0, 5), np.float32)
 
@@ -68,9 +72,8 @@ class FaceDetector(ABC):
         x1, y1 = min(frame.shape[1], int(cx + half) + 1), min(frame.shape[0], int(cy + half) + 1)
         if x1 - x0 < 8 or y1 - y0 < 8:
             return NO_BOXES
-        scale = self.track_face_px / side
-        sizes = (0.6 * side * min(scale, 1.0), 1.6 * side * min(scale, 1.0))
-        boxes = self._detect_scaled(frame[y0:y1, x0:x1], scale, sizes)
+        sizes = (0.6 * side, 1.6 * side)
+        boxes = self._detect_scaled(frame[y0:y1, x0:x1], self.track_face_px / side, sizes)
         boxes[:, [0, 2]] += x0
         boxes[:, [1, 3]] += y0
         return boxes
@@ -78,11 +81,16 @@ class FaceDetector(ABC):
     def _detect_scaled(
         self, image: np.ndarray, scale: float, sizes: tuple[float, float] | None
     ) -> np.ndarray:
-        """Detect on ``image`` shrunk by ``scale`` (never enlarged); boxes in ``image`` px."""
-        scale = min(1.0, scale)
-        small = image
-        if scale < 1.0:
-            small = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        """Detect on ``image`` shrunk by about ``scale``; boxes in ``image`` pixels.
+
+        The image is area-averaged by the whole factor ``floor(1 / scale)`` (never
+        enlarged), OpenCV's fast path, so it ends up at least as large as asked.
+        """
+        factor = max(1, int(1.0 / scale + 1e-9))
+        small = shrink_by(image, factor) if factor > 1 else image
+        scale = 1.0 / factor
+        if sizes is not None:
+            sizes = (sizes[0] * scale, sizes[1] * scale)
         boxes = np.asarray(self._detect(small, sizes), np.float32).reshape(-1, 5)
         if sizes is not None and len(boxes):
             side = np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])

@@ -24,6 +24,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 
 
@@ -165,7 +166,6 @@ class TimelineStream:
             time_base = stream.time_base
             origin = _file_start(container, stream) if self.start_s is None else self.start_s
             step = 1 / (stream.average_rate or stream.guessed_rate or self.fps)
-            pixel_format = "gray" if self.gray else "rgb24"
             last_time: Fraction | None = None
             try:
                 for frame in container.decode(stream):
@@ -176,7 +176,7 @@ class TimelineStream:
                         time = pts * time_base - origin
                     last_time = time
                     self.stats.decoded += 1
-                    array = frame.to_ndarray(format=pixel_format)
+                    array = gray_array(frame) if self.gray else frame.to_ndarray(format="rgb24")
                     array.flags.writeable = False
                     yield math.floor(time * self.fps + Fraction(1, 2)), array
             except av.FFmpegError as exc:
@@ -225,6 +225,33 @@ class TimelineStream:
                 self.stats.repeated += 1
             self.stats.emitted += 1
             yield index, array
+
+
+# studio ("limited", MPEG) range luma 16..235 -> full range 0..255, rounded and clipped:
+# exactly what FFmpeg's swscale computes for a yuv -> gray conversion (checked on all values)
+_LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * 255 / 219), 0, 255).astype(np.uint8)
+_FULL_RANGE_FORMATS = {"gray", "yuvj420p", "yuvj422p", "yuvj444p", "yuvj440p", "yuvj411p"}
+_LIMITED_RANGE_FORMATS = {"yuv420p", "yuv422p", "yuv444p", "yuv440p", "yuv411p", "yuv410p",
+                          "nv12", "nv21", "nv16", "nv24"}
+
+
+def gray_array(frame: av.VideoFrame) -> np.ndarray:
+    """Full-range gray (H, W) uint8 of a decoded frame, the values of ``to_ndarray("gray")``.
+
+    For 8-bit YUV frames this reads the luma plane as it is (full range) or through a
+    lookup table (studio range), which at 1080p costs a fraction of a swscale pass;
+    other pixel formats go through swscale.
+    """
+    name = frame.format.name
+    full = name in _FULL_RANGE_FORMATS or (
+        name in _LIMITED_RANGE_FORMATS and frame.color_range == 2  # AVCOL_RANGE_JPEG
+    )
+    if not full and name not in _LIMITED_RANGE_FORMATS:
+        return frame.to_ndarray(format="gray")
+    plane = frame.planes[0]
+    rows = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height]
+    luma = rows[:, : frame.width]
+    return luma.copy() if full else cv2.LUT(luma, _LIMITED_TO_FULL)
 
 
 def iter_timeline_frames(

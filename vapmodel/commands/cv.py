@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", type=existing_dir, required=True, help="shard directory with splits.json")
     parser.add_argument("--folds", type=positive_int, default=4, help="number of folds to run (paper: 4)")
     parser.add_argument("--backbone", choices=BACKBONES, default=None)
-    parser.add_argument("--config", default=None, help="packaged config name or YAML file (default talknet)")
+    parser.add_argument("--config", default=None, help="packaged config name or YAML file; None: talknet")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--out", type=Path, default=Path("runs/cv"), help="folder for fold_K runs and the tables")
     parser.add_argument("--no-progress", action="store_true")

@@ -19,9 +19,9 @@ BACKBONES = ("talknet", "whisper_flamingo", "cpc_resnet")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", type=existing_dir, help="shard directory of `vapdata build` (with splits.json)")
     parser.add_argument("--out", type=Path, default=Path("runs/mmvap"), help="run directory to create")
-    parser.add_argument("--fold", type=non_negative_int, default=None, help="fold of splits.json (default 0)")
-    parser.add_argument("--backbone", choices=BACKBONES, default=None, help="backbone (default: the config's)")
-    parser.add_argument("--config", default=None, help="packaged config name (tiny, talknet, whisper_flamingo_small, cpc_resnet) or YAML file; default talknet")
+    parser.add_argument("--fold", type=non_negative_int, default=None, help="fold of splits.json; None: the config's data.fold (0)")
+    parser.add_argument("--backbone", choices=BACKBONES, default=None, help="backbone; None: the config's backbone.name")
+    parser.add_argument("--config", default=None, help="packaged config name (tiny, talknet, whisper_flamingo_small, cpc_resnet) or YAML file; None: talknet, the paper's setting")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
     parser.add_argument("--corpus", type=comma_list, default=None, help="train on these corpora only, e.g. noxi,noxij")
