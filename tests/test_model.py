@@ -166,15 +166,7 @@ def test_full_finetuning_trains_the_backbone() -> None:
     assert all(p.requires_grad for p in model.backbone.parameters())
 
 
-TALKNET_MFCC_LOOKAHEAD = pytest.mark.xfail(
-    strict=True,
-    reason="TalkNet's last MFCC window of frame t reaches 15 ms into frame t+1 (vapmodel/backbones/talknet.py)",
-)
-
-
-@pytest.mark.parametrize(
-    "name", [pytest.param("talknet", marks=TALKNET_MFCC_LOOKAHEAD), "whisper_flamingo", "cpc_resnet"]
-)
+@pytest.mark.parametrize("name", ["talknet", "whisper_flamingo", "cpc_resnet"])
 def test_real_tiny_backbones_build_run_and_stay_causal(name: str) -> None:
     from vapmodel.config import load_config
     from vapmodel.model import build_model

@@ -338,7 +338,7 @@ def test_features_feed_encode():
     faces = torch.rand(2, 5, 112, 112) * 255
     features = network.features(audio, faces)
     assert features["mfcc"].shape == (2, 20, 13)
-    assert torch.equal(features["mfcc"], TalkNet.mfcc(audio))
+    assert torch.equal(features["mfcc"], TalkNet.mfcc(audio, causal=True))
     with torch.no_grad():
         torch.testing.assert_close(network(audio, faces), network.encode(**features))
 
@@ -347,3 +347,15 @@ def test_mismatched_lengths_are_rejected():
     network = TalkNet.tiny()
     with pytest.raises(ValueError, match="4 × 5"):
         network(torch.randn(1, 19, 13), torch.rand(1, 5, 112, 112))
+
+
+def test_causal_mfcc_of_frame_t_reads_no_audio_after_frame_t():
+    audio = torch.randn(1, 640 * 5) * 0.1
+    later = audio.clone()
+    later[:, 640 * 3 :] = torch.randn(1, 640 * 2)
+    plain, causal = mfcc(audio, causal=False), mfcc(audio, causal=True)
+    assert plain.shape == causal.shape == (1, 20, 13)
+    torch.testing.assert_close(mfcc(later, causal=True)[:, :12], causal[:, :12], atol=0, rtol=0)
+    assert not torch.equal(mfcc(later, causal=False)[:, :12], plain[:, :12])  # the 15 ms look-ahead
+    delayed = torch.cat([torch.zeros(1, 240), audio], dim=1)  # 15 ms later
+    assert torch.equal(causal, mfcc(delayed, n_video_frames=5))

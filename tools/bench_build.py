@@ -60,12 +60,18 @@ def _full_build(root: str, out: str, profile: str | None, queue) -> None:
 
 
 def _peak() -> dict:
-    """Peak resident memory of this process (VmHWM: unlike ru_maxrss it is not
-    inherited from the parent across exec, so the generator's memory does not count)."""
+    """Peak resident memory and CPU seconds (all threads) of this process.
+
+    VmHWM, unlike ru_maxrss, is not inherited from the parent across exec, so the
+    generator's memory does not count. CPU time is what a loaded machine distorts least,
+    and what a ``-j N`` build with every core busy pays.
+    """
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    out = {"cpu_s": usage.ru_utime + usage.ru_stime, "peak_mb": usage.ru_maxrss / 1024}
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
-            return {"peak_mb": int(line.split()[1]) / 1024}
-    return {"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            out["peak_mb"] = int(line.split()[1]) / 1024
+    return out
 
 
 def _in_process(target, *args) -> dict:
@@ -126,10 +132,12 @@ def main() -> None:
           f"{decode['frames']} video frames decoded")
     print(f"{'':22}{'decode only':>14}{'full build':>14}")
     print(f"{'seconds':22}{decode['seconds']:14.2f}{build['seconds']:14.2f}")
+    print(f"{'CPU seconds':22}{decode['cpu_s']:14.2f}{build['cpu_s']:14.2f}")
     print(f"{'x real time':22}{build['duration_s'] / decode['seconds']:14.2f}"
           f"{build['duration_s'] / build['seconds']:14.2f}")
     print(f"{'peak memory (MB)':22}{decode['peak_mb']:14.0f}{build['peak_mb']:14.0f}")
-    print(f"build / decode ratio: {build['seconds'] / decode['seconds']:.2f}")
+    print(f"build / decode ratio: {build['seconds'] / decode['seconds']:.2f} (wall), "
+          f"{build['cpu_s'] / decode['cpu_s']:.2f} (CPU)")
     print(f"shard bytes per session hour: {build['bytes'] / hours / 1e6:.1f} MB")
 
 

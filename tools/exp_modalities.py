@@ -60,15 +60,19 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/modalities"))
     parser.add_argument("--config", default="tiny")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--modalities", default=",".join(MODALITIES), help="subset to run, e.g. audio,av")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args()
-    reports = {m: run_modality(m, args) for m in MODALITIES}
+    chosen = [m for m in MODALITIES if m in args.modalities.split(",")]
+    reports = {m: run_modality(m, args) for m in chosen}
     text = table(reports)
     (args.out / "modalities.md").write_text(text)
     print(text)
-    av, audio = reports["av"]["shift_prediction"]["f1"], reports["audio"]["shift_prediction"]["f1"]
-    print(f"shift prediction F1: audio-visual {_fmt(av)} vs audio-only {_fmt(audio)}: "
-          f"{'audio-visual better' if (av or 0) > (audio or 0) else 'audio-visual NOT better'}")
+    if {"av", "audio"} <= set(reports):
+        for metric in ("f1", "balanced_accuracy"):
+            av, audio = (reports[m]["shift_prediction"][metric] for m in ("av", "audio"))
+            verdict = "audio-visual better" if (av or 0) > (audio or 0) else "audio-visual NOT better"
+            print(f"shift prediction {metric}: audio-visual {_fmt(av)} vs audio-only {_fmt(audio)}: {verdict}")
 
 
 if __name__ == "__main__":

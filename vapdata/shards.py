@@ -285,8 +285,18 @@ def encode_audio(audio: np.ndarray) -> bytes:
 
 
 def float_to_int16(audio: np.ndarray) -> np.ndarray:
-    """Quantise float audio to int16 the way soundfile reads it back (x * 32768)."""
-    return np.clip(np.rint(np.asarray(audio, np.float64) * 32768.0), -32768, 32767).astype(np.int16)
+    """Quantise float audio to int16 the way soundfile reads it back (x * 32768).
+
+    float32 input is scaled in float32, in one temporary array: multiplying by a power of
+    two is exact, so the result equals the float64 computation without its four
+    float64 temporaries (60 MB for a 60 s stereo chunk).
+    """
+    audio = np.asarray(audio)
+    work_type = np.float32 if audio.dtype == np.float32 else np.float64
+    scaled = np.multiply(audio, 32768.0, dtype=work_type)
+    np.rint(scaled, out=scaled)
+    np.clip(scaled, -32768, 32767, out=scaled)
+    return scaled.astype(np.int16)
 
 
 def decode_audio(data: bytes, dtype: str = "float32") -> np.ndarray:

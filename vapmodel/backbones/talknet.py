@@ -122,7 +122,7 @@ def _mfcc_matrices(nfft: int, nfilt: int, numcep: int, ceplifter: int) -> tuple[
     return fbank, dct * lifter
 
 
-def mfcc(audio: Tensor, n_video_frames: int | None = None) -> Tensor:
+def mfcc(audio: Tensor, n_video_frames: int | None = None, causal: bool = False) -> Tensor:
     """TalkNet's input features: 13 MFCCs at 100 Hz from 16 kHz float audio (B, S) in [-1, 1].
 
     Identical to ``python_speech_features.mfcc(int16_audio, 16000, numcep=13)`` (25 ms
@@ -131,8 +131,16 @@ def mfcc(audio: Tensor, n_video_frames: int | None = None) -> Tensor:
     (B, 4T, 13). ``T`` is ``n_video_frames`` or ``S // 640``; the 4T-th frame that the
     framing leaves out (N s give 100N - 1 frames) repeats the last one, which is causal,
     where TalkNet's training loader wraps around to the first frame.
+
+    ``causal=True`` delays the audio by 15 ms (240 zero samples in front), so MFCC frame j
+    ends exactly at sample 160·(j + 1) and no feature of video frame t reads audio of
+    frame t + 1 (the plain framing's last window of each frame reaches 15 ms ahead).
     """
     frame_len, frame_step, nfft = 400, 160, 512
+    if n_video_frames is None:
+        n_video_frames = audio.shape[1] // SAMPLES_PER_FRAME
+    if causal:
+        audio = F.pad(audio, (frame_len - frame_step, 0))
     x = audio.to(torch.float64) * INT16_SCALE
     x = torch.cat([x[:, :1], x[:, 1:] - 0.97 * x[:, :-1]], dim=1)
     n_samples = x.shape[1]
@@ -148,8 +156,7 @@ def mfcc(audio: Tensor, n_video_frames: int | None = None) -> Tensor:
     mel = torch.where(mel == 0, tiny, mel)
     feats = torch.log(mel) @ dct.to(power.device)
     feats[..., 0] = torch.log(energy)
-    target = MFCC_PER_FRAME * (n_video_frames if n_video_frames is not None
-                               else n_samples // SAMPLES_PER_FRAME)
+    target = MFCC_PER_FRAME * n_video_frames
     if feats.shape[1] < target:
         feats = torch.cat([feats, feats[:, -1:].expand(-1, target - feats.shape[1], -1)], dim=1)
     return feats[:, :target].to(torch.float32)
@@ -481,7 +488,8 @@ class TalkNet(Backbone):
 
     def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
         """MFCCs of the 16 kHz audio (B, 640·T) and the faces, as :meth:`encode` takes them."""
-        return {"mfcc": mfcc(audio, n_video_frames=faces.shape[1]), "faces": faces}
+        features = mfcc(audio, n_video_frames=faces.shape[1], causal=self.causal)
+        return {"mfcc": features, "faces": faces}
 
     def encode(self, mfcc: Tensor, faces: Tensor) -> Tensor:
         """Fused audio-visual embedding (B, T, 256) from MFCC (B, 4T, 13) and faces (B, T, H, W)."""
