@@ -216,9 +216,9 @@ def test_av_shift_is_applied_to_the_video_only_when_asked(tmp_path):
 
 def test_rolling_buffer_returns_the_requested_items_from_one_fixed_array():
     blocks = (np.arange(i, i + 7) for i in range(0, 70, 7))
-    buffer = RollingBuffer(blocks, capacity=10, dtype=np.int64)
-    storage = buffer.take(0, 10)
-    assert storage.tolist() == list(range(10))
+    storage = np.empty(10, np.int64)
+    buffer = RollingBuffer(blocks, storage)
+    assert buffer.take(0, 10).tolist() == list(range(10))
     assert buffer.take(5, 12).tolist() == list(range(5, 12))  # overlapping request
     assert buffer.take(8, 18).tolist() == list(range(8, 18))
     assert np.shares_memory(buffer.take(9, 19), storage)  # never reallocated
@@ -231,7 +231,7 @@ def test_rolling_buffer_returns_the_requested_items_from_one_fixed_array():
 
 
 def test_rolling_buffer_splits_blocks_larger_than_its_capacity():
-    buffer = RollingBuffer([np.arange(25.0)], capacity=4)
+    buffer = RollingBuffer([np.arange(25.0)], np.empty(4))
     assert [buffer.take(s, s + 4).tolist() for s in (0, 3, 10)] == [
         [0, 1, 2, 3], [3, 4, 5, 6], [10, 11, 12, 13]]
 

@@ -61,8 +61,8 @@ def recorded(monkeypatch):
     calls = []
 
     def record(chunk, codec):
-        media = record.media
-        calls.append((chunk.start_frame + chunk.n_frames, dict(media.pulled)))
+        assert not chunk.faces.flags.owndata and not chunk.audio.flags.owndata  # no copies
+        calls.append((chunk.start_frame + chunk.n_frames, dict(record.media.pulled)))
         return {"__key__": chunk.key, "meta.json": b"{}"}
 
     monkeypatch.setattr(build_module, "encode_sample", record)

@@ -214,27 +214,20 @@ class RollingBuffer:
     """A window over a stream of array blocks (axis 0), pulled on demand, in one fixed array.
 
     ``take(start, end)`` returns items [start, end) of the stream (``end - start`` at most
-    ``capacity``); items before ``start`` are forgotten. The items live in one array of
-    ``capacity`` items allocated up front and reused, so memory is the capacity plus the
-    unused part of one block, whatever the stream length, and nothing is reallocated per
-    request. The result is a view into that array, valid until the next ``take``. Past
-    the end of the stream it is padded with ``fill``.
+    the capacity, ``len(storage)``); items before ``start`` are forgotten. The items live
+    in ``storage``, allocated once by the caller and reused, so memory is the capacity
+    plus the unused part of one block, whatever the stream length, and nothing is
+    reallocated per request. The result is ``storage[:end - start]``, valid until the next
+    ``take``. Past the end of the stream it is padded with ``fill``.
     """
 
-    def __init__(
-        self,
-        blocks: Iterable[np.ndarray],
-        capacity: int,
-        item_shape: tuple[int, ...] = (),
-        dtype: Any = np.float32,
-        fill: Any = 0,
-    ) -> None:
-        if capacity < 1:
-            raise ValueError(f"capacity must be >= 1 item, got {capacity}")
+    def __init__(self, blocks: Iterable[np.ndarray], storage: np.ndarray, fill: Any = 0) -> None:
+        if len(storage) < 1:
+            raise ValueError("the storage of a RollingBuffer must hold at least one item")
         self._blocks = iter(blocks)
-        self._data = np.empty((capacity, *item_shape), dtype)
+        self._data = storage
         self._pending: np.ndarray | None = None  # the part of a block that did not fit yet
-        self.capacity = capacity
+        self.capacity = len(storage)
         self.start = 0  # stream index of the first item held
         self.end = 0  # stream index after the last item held
         self.fill = fill
@@ -312,15 +305,18 @@ FACE_ROW = 1 + CROP_SIZE * CROP_SIZE  # one packed face frame: [present, crop pi
 
 
 class FaceBuffer:
-    """Rolling crops and face-present flags of one speaker on the timeline."""
+    """Rolling crops and face-present flags of one speaker on the timeline.
+
+    ``storage`` is a ``(capacity, FACE_ROW)`` uint8 array of rows [present, pixels...].
+    """
 
     def __init__(
-        self, source: FaceSource | None, capacity: int, absent_before: int = 0
+        self, source: FaceSource | None, storage: np.ndarray, absent_before: int = 0
     ) -> None:
         self.source = source
         self.absent_before = absent_before
         blocks = _face_rows(source) if source is not None else iter(())
-        self._buffer = RollingBuffer(blocks, capacity, (FACE_ROW,), np.uint8, fill=0)
+        self._buffer = RollingBuffer(blocks, storage, fill=0)
 
     def take(self, start: int, end: int) -> tuple[np.ndarray, np.ndarray]:
         """(crops (n, 112, 112) uint8, present (n,) bool) for frames [start, end).
@@ -391,13 +387,13 @@ def build_session(
     if timeline.n_frames == 0:
         raise SessionBuildError(f"no common span: stream durations {durations}")
     va = media.va(timeline.duration_s)
-    capacity = min(config.layout.chunk_frames, timeline.n_frames)  # frames held per stream
-    audio = [_audio_buffer(media, speaker, capacity) for speaker in (0, 1)]
-    faces = [FaceBuffer(media.faces(s, timeline.n_frames, 0.0), capacity) for s in (0, 1)]
+    storage = ChunkStorage(min(config.layout.chunk_frames, timeline.n_frames))
+    audio = [_audio_buffer(media, s, storage.audio[s]) for s in (0, 1)]
+    faces = [FaceBuffer(media.faces(s, timeline.n_frames, 0.0), storage.face_rows[s]) for s in (0, 1)]
     offsets = _probe_offsets(audio, faces, config.layout.chunk_frames, timeline.n_frames)
     shifts = [o.shift_frames if config.av_shift else 0 for o in offsets]
     if any(shifts):
-        timeline, faces = _apply_shifts(media, durations, shifts, capacity)
+        timeline, faces = _apply_shifts(media, durations, shifts, storage)
     writer = SessionShardWriter(out_dir, session.slug, config.shard_bytes)
     try:
         spans = config.layout.chunks(timeline.n_frames)
@@ -405,9 +401,8 @@ def build_session(
         va_frames = _va_frames(va, timeline.n_frames)
         segments = va.to_json()
         bar = tqdm(spans, desc=session.id, unit="chunk", leave=False, disable=not progress)
-        arrays = ChunkArrays(capacity)
         for span in bar:
-            chunk = _read_chunk(session, span, audio, faces, arrays, va_frames, segments, static)
+            chunk = _read_chunk(session, span, audio, faces, storage, va_frames, segments, static)
             writer.write(encode_sample(chunk, config.codec))
         for buffer, _ in audio:
             buffer.drain()  # read to the end so the level statistics cover the whole file
@@ -458,11 +453,10 @@ def build_session(
 
 
 def _audio_buffer(
-    media: SessionMedia, speaker: int, capacity_frames: int
+    media: SessionMedia, speaker: int, storage: np.ndarray
 ) -> tuple[RollingBuffer, Callable[[], dict]]:
     blocks, stats = media.audio_blocks(speaker)
-    per_frame = SAMPLE_RATE // FRAME_HZ
-    return RollingBuffer(blocks, capacity_frames * per_frame, (), np.float32, fill=0.0), stats
+    return RollingBuffer(blocks, storage, fill=0.0), stats
 
 
 def _probe_offsets(
@@ -483,7 +477,7 @@ def _probe_offsets(
 
 
 def _apply_shifts(
-    media: SessionMedia, durations: dict[str, float], shifts: Sequence[int], capacity: int
+    media: SessionMedia, durations: dict[str, float], shifts: Sequence[int], storage: ChunkStorage
 ) -> tuple[Timeline, list[FaceBuffer]]:
     """Timeline and face streams with each video delayed by its shift (frames)."""
     shifted = dict(durations)
@@ -492,8 +486,8 @@ def _apply_shifts(
             shifted[f"video_{key}"] -= max(shift, 0) / FRAME_HZ
     timeline = common_timeline(shifted)
     faces = [
-        FaceBuffer(media.faces(s, timeline.n_frames, shifts[s] / FRAME_HZ),
-                   min(capacity, max(timeline.n_frames, 1)), absent_before=max(-shifts[s], 0))
+        FaceBuffer(media.faces(s, timeline.n_frames, shifts[s] / FRAME_HZ), storage.face_rows[s],
+                   absent_before=max(-shifts[s], 0))
         for s in (0, 1)
     ]
     return timeline, faces
@@ -533,30 +527,30 @@ def _static_meta(session, config, va, offsets, shifts, media, timeline, n_chunks
     }
 
 
-class ChunkArrays:
-    """The audio and face arrays of the chunk being encoded, allocated once per session.
+class ChunkStorage:
+    """Both speakers' rolling audio and face rows, one array per kind, allocated once.
 
-    Every chunk is copied into (a view of) the same arrays, so building a chunk
-    allocates nothing large and the heap does not fragment chunk after chunk.
+    The rolling buffers fill ``audio[s]`` and ``face_rows[s]`` in place; as both speakers
+    are always asked for the same span, the chunk's ``(2, ...)`` audio and faces are views
+    of these arrays: building a chunk copies and allocates nothing large.
     """
 
     def __init__(self, capacity_frames: int) -> None:
         per_frame = SAMPLE_RATE // FRAME_HZ
         self.audio = np.empty((2, capacity_frames * per_frame), np.float32)
-        self.faces = np.empty((2, capacity_frames, CROP_SIZE, CROP_SIZE), np.uint8)
+        self.face_rows = np.empty((2, capacity_frames, FACE_ROW), np.uint8)
 
-    def fill(self, audio: Sequence[np.ndarray], faces: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Both speakers' streams as (2, ...) views of the arrays."""
-        samples = np.stack(audio, out=self.audio[:, : len(audio[0])])
-        crops = np.stack(faces, out=self.faces[:, : len(faces[0])])
-        return samples, crops
+    def faces(self, n_frames: int) -> np.ndarray:
+        """(2, n_frames, 112, 112) view of the crops held."""
+        return self.face_rows[:, :n_frames, 1:].reshape(2, n_frames, CROP_SIZE, CROP_SIZE)
 
 
-def _read_chunk(session, span: ChunkSpan, audio, faces, arrays: ChunkArrays, va_frames, segments,
-                static) -> Chunk:
+def _read_chunk(session, span: ChunkSpan, audio, faces, storage: ChunkStorage, va_frames,
+                segments, static) -> Chunk:
     first, last = span.sample_range(SAMPLE_RATE)
-    crops, present = zip(*(face.take(span.start_frame, span.end_frame) for face in faces))
-    samples, crops = arrays.fill([buffer.take(first, last) for buffer, _ in audio], crops)
+    for buffer, _ in audio:
+        buffer.take(first, last)
+    present = [face.take(span.start_frame, span.end_frame)[1] for face in faces]
     meta = {
         **static,
         "chunk_index": span.index,
@@ -567,8 +561,8 @@ def _read_chunk(session, span: ChunkSpan, audio, faces, arrays: ChunkArrays, va_
     }
     return Chunk(
         key=sample_key(session.slug, span.index),
-        audio=samples,
-        faces=crops,
+        audio=storage.audio[:, : last - first],
+        faces=storage.faces(span.n_frames),
         mask=np.stack(present, axis=1),
         va=va_frames[span.start_frame : span.end_frame],
         va_segments=_segments_in(segments, span.start_s, span.end_s),
