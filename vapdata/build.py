@@ -39,7 +39,7 @@ from vapdata.align import (
     estimate_av_offset,
     mouth_activity,
 )
-from vapdata.annotations._files import atomic_write_bytes
+from vapdata.fsutil import atomic_write_bytes
 from vapdata.index import (
     INDEX_NAME,
     IndexEntry,

@@ -13,7 +13,7 @@ import os
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from vapdata.annotations._files import atomic_write_bytes
+from vapdata.fsutil import atomic_write_bytes
 
 FORMAT_VERSION = 1
 INDEX_NAME = "index.jsonl"

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from vapdata import __version__
-from vapdata.annotations._files import atomic_write_bytes
+from vapdata.fsutil import atomic_write_bytes
 
 N_GROUPS = 10
 MIN_SESSIONS = 3  # one each for train, validation and test

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from vapdata.annotations._files import atomic_write_bytes, read_text
 from vapdata.annotations.nova import (
     Annotation,
     Label,
@@ -21,6 +20,7 @@ from vapdata.annotations.nova import (
     format_number,
     parse_number,
 )
+from vapdata.fsutil import atomic_write_bytes, read_text
 
 TRANSCRIPT_SCHEME = "transcript"
 

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from vapdata.annotations._files import atomic_write_many, decode_text
+from vapdata.fsutil import atomic_write_many, decode_text
 
 GARBAGE = -1  # NOVA's id for "garbage" segments in discrete schemes
 DATA_SUFFIX = "~"

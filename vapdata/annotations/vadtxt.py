@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import NamedTuple
 
-from vapdata.annotations._files import atomic_write_bytes, read_text
+from vapdata.fsutil import atomic_write_bytes, read_text
 
 SPEECH, SILENCE = "speech", "silence"
 

@@ -48,8 +48,8 @@ def synthesise(args: argparse.Namespace, corpus: Path) -> None:
 
 
 def inventory(corpus: Path, out: Path) -> Path:
-    from vapdata.annotations._files import atomic_write_bytes
     from vapdata.corpora.scan import format_table, scan
+    from vapdata.fsutil import atomic_write_bytes
 
     report = scan("noxi", corpus)
     print(format_table(report))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from vapdata.annotations._files import atomic_write_bytes
 from vapdata.cliutil import CommandError, existing_dir, existing_file
+from vapdata.fsutil import atomic_write_bytes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

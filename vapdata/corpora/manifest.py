@@ -30,10 +30,10 @@ from pathlib import Path
 
 import yaml
 
-from vapdata.annotations._files import read_text
 from vapdata.annotations.nova import ANNOTATION_SUFFIX, parse_annotation_filename
 from vapdata.corpora.checks import session_problems
 from vapdata.corpora.languages import normalise_language
+from vapdata.fsutil import read_text
 from vapdata.session import Session, Speaker
 
 MANIFEST_NAMES = ("manifest.csv", "manifest.yaml", "manifest.yml", "manifest.json")

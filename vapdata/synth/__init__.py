@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vapdata import __version__
-from vapdata.annotations._files import atomic_write_bytes
+from vapdata.fsutil import atomic_write_bytes
 from vapdata.synth.audio import Room, Voice, draw_voice, render_channels
 from vapdata.synth.conversation import Conversation, TurnTakingStyle, generate_conversation
 from vapdata.synth.face import FaceRenderer, Look, draw_look, face_tracks, write_video

@@ -29,7 +29,6 @@ import numpy as np
 import openpyxl
 import soundfile as sf
 
-from vapdata.annotations._files import atomic_write_bytes
 from vapdata.annotations.csv import write_nova_csv
 from vapdata.annotations.nova import (
     Annotation,
@@ -39,6 +38,7 @@ from vapdata.annotations.nova import (
     write_annotation,
 )
 from vapdata.annotations.vadtxt import write_vad_txt
+from vapdata.fsutil import atomic_write_bytes
 from vapdata.synth.conversation import Conversation
 
 LAYOUTS = ("A", "B", "C")

@@ -1,4 +1,4 @@
-"""Small file helpers shared by the annotation readers/writers and the session index.
+"""File helpers shared by every writer in vapdata: atomic writes and tolerant text reading.
 
 Writes go to a temporary name in the same folder and are then renamed, so a killed
 process never leaves a half-written file that looks complete. Text from Windows tools
@@ -33,6 +33,7 @@ def atomic_write_many(files: Iterable[tuple[str | os.PathLike, bytes]]) -> None:
             target.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
             staged.append((tmp, target))
+            os.fchmod(fd, _default_file_mode())  # mkstemp's 0600 would make outputs private
             with os.fdopen(fd, "wb") as handle:
                 handle.write(data)
         for tmp, target in staged:
@@ -41,6 +42,13 @@ def atomic_write_many(files: Iterable[tuple[str | os.PathLike, bytes]]) -> None:
         for tmp, _ in staged:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+
+
+def _default_file_mode() -> int:
+    """0666 minus the process umask: the mode ``open()`` would give a new file."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 def decode_text(data: bytes) -> tuple[str, str]:
