@@ -20,6 +20,7 @@ segment-to-frame rule (:func:`vapmodel.objective.segments_to_va`).
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,6 +84,26 @@ class VadSettings:
     threshold: float = 0.5
 
 
+def segments_to_va(
+    segments_per_speaker: Sequence[Iterable[tuple[float, float]]],
+    duration: float,
+    frame_hz: float = 50,
+) -> np.ndarray:
+    """VA frames (N, n_speakers) uint8 from (start_s, end_s) speech segments, the reference rule.
+
+    Both ends become ``int(t / (1 / hz))`` (float error included: 0.58 s → frame 28 at
+    50 Hz) and frames [start, end) are set; N = ``int(duration / (1 / hz))`` (segment
+    ends past N are clipped).
+    """
+    hop = 1 / frame_hz
+    n_frames = int(duration / hop)
+    va = np.zeros((n_frames, len(segments_per_speaker)), dtype=np.uint8)
+    for channel, segments in enumerate(segments_per_speaker):
+        for start, end in segments:
+            va[int(start / hop) : int(end / hop), channel] = 1
+    return va
+
+
 @dataclass
 class SessionVA:
     """Speech segments of speaker A and B, and where they came from."""
@@ -94,8 +115,6 @@ class SessionVA:
 
     def frames(self, frame_hz: float, duration_s: float | None = None) -> np.ndarray:
         """(N, 2) uint8 VA frames at ``frame_hz`` by the objective's conversion."""
-        from vapmodel.objective import segments_to_va
-
         duration = duration_s if duration_s is not None else self.duration_s
         if duration is None:
             duration = max((end for track in self.segments for _, end in track), default=0.0)

@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from vapdata.va import segments_to_va  # noqa: F401  (re-exported; numpy-only so builds need no torch)
+
 ArrayLike = np.ndarray | Tensor
 
 DEFAULT_FRAME_HZ = 50
@@ -215,26 +217,6 @@ def semantic_loss(logits: Tensor, labels: Tensor, mask: Tensor | None = None) ->
     in_group = groups[true_state]  # (B, T, K)
     group_log_prob = log_probs.masked_fill(~in_group, float("-inf")).logsumexp(dim=-1)
     return _masked_mean(-group_log_prob.flatten(), mask)
-
-
-def segments_to_va(
-    segments_per_speaker: Sequence[Iterable[tuple[float, float]]],
-    duration: float,
-    frame_hz: float = DEFAULT_FRAME_HZ,
-) -> np.ndarray:
-    """VA frames (N, n_speakers) uint8 from (start_s, end_s) speech segments, the reference rule.
-
-    Both ends become ``int(t / (1 / hz))`` (float error included: 0.58 s → frame 28 at
-    50 Hz) and frames [start, end) are set; N = ``int(duration / (1 / hz))`` (segment
-    ends past N are clipped).
-    """
-    hop = 1 / frame_hz
-    n_frames = int(duration / hop)
-    va = np.zeros((n_frames, len(segments_per_speaker)), dtype=np.uint8)
-    for channel, segments in enumerate(segments_per_speaker):
-        for start, end in segments:
-            va[int(start / hop) : int(end / hop), channel] = 1
-    return va
 
 
 def _codec_for_classes(n_classes: int) -> VAPCodec:

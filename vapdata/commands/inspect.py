@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def session_va(entry) -> np.ndarray:
     """(n_frames, 2) VA of a session from its index segments (the objective's conversion)."""
-    from vapmodel.objective import segments_to_va
+    from vapdata.va import segments_to_va
 
     va = segments_to_va([entry.va_segments["a"], entry.va_segments["b"]], entry.duration_s, FRAME_HZ)
     return va[: entry.n_frames]
