@@ -78,37 +78,32 @@ def run_cli(
 # --- argument types: validate at parse time so errors name the flag -----------------
 
 
+def _bounded_number(text: str, parse: type, minimum: float, strict: bool) -> float:
+    """Parse ``text`` with ``parse`` (int or float) and check it is >= (or >) ``minimum``."""
+    try:
+        value = parse(text)
+    except ValueError:
+        kind = "a whole number" if parse is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+    if value < minimum or (strict and value == minimum):
+        bound = f"> {minimum}" if strict else f">= {minimum}"
+        raise argparse.ArgumentTypeError(f"expected a number {bound}, got {value}")
+    return value
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
-    return value
+    return _bounded_number(text, int, 1, strict=False)
 
 
 def non_negative_int(text: str) -> int:
     """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
-    return value
+    return _bounded_number(text, int, 0, strict=False)
 
 
 def positive_float(text: str) -> float:
     """argparse type: a number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value}")
-    return value
+    return _bounded_number(text, float, 0, strict=True)
 
 
 def existing_dir(text: str) -> Path:

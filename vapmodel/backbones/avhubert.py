@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from vapmodel.backbones.base import keep_batchnorm_frozen
 from vapmodel.backbones.causal import CausalConv3d, causal_attention_mask
 from vapmodel.backbones.checkpoints import (
     CheckpointError,
@@ -290,9 +291,7 @@ class AVHubertVisualEncoder(nn.Module):
     def train(self, mode: bool = True) -> AVHubertVisualEncoder:
         super().train(mode)
         if self.frozen_batchnorm:
-            for module in self.modules():
-                if isinstance(module, nn.modules.batchnorm._BatchNorm):
-                    module.eval()
+            keep_batchnorm_frozen(self)
         return self
 
     def forward(self, mouths: Tensor) -> Tensor:

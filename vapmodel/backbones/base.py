@@ -53,7 +53,12 @@ class Backbone(nn.Module):
     def train(self, mode: bool = True) -> Backbone:
         super().train(mode)
         if self.freeze_batchnorm:
-            for module in self.modules():
-                if isinstance(module, nn.modules.batchnorm._BatchNorm):
-                    module.eval()
+            keep_batchnorm_frozen(self)
         return self
+
+
+def keep_batchnorm_frozen(module: nn.Module) -> None:
+    """Put every BatchNorm under ``module`` in eval mode: running statistics, no updates."""
+    for sub in module.modules():
+        if isinstance(sub, nn.modules.batchnorm._BatchNorm):
+            sub.eval()
