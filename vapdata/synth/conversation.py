@@ -47,7 +47,9 @@ class TurnTakingStyle:
     syllable_range_s: tuple[float, float] = (0.13, 0.26)
     syllable_gap_s: float = 0.03  # largest gap between syllables of one IPU
     breath_chance: float = 0.35  # chance of an audible breath before an IPU after a pause
-    precursor_lead_s: tuple[float, float] = (0.35, 0.7)  # before the onset of a taken turn
+    # A precursor starts this long before the end of the turn it will take over, so it is
+    # visible in the 0.5 s before the silence that shift prediction scores.
+    precursor_lead_s: tuple[float, float] = (0.4, 0.8)
     nod_lead_s: tuple[float, float] = (0.3, 0.5)  # before a backchannel's onset
     nod_duration_s: float = 0.6
     lead_in_s: tuple[float, float] = (0.5, 1.5)  # silence at the session start
@@ -252,9 +254,11 @@ class _Builder:
         self.listener_busy_until[listener] = bc.end + 1.5
         self.last_end[listener] = bc.end
 
-    def precursor(self, speaker: int, onset: float) -> None:
+    def precursor(self, speaker: int, turn_end: float, onset: float) -> None:
+        """The incoming speaker's cue: from before the other's turn ends until just after onset."""
         lead = self.rng.uniform(*self.style.precursor_lead_s)
-        self.conv.cues.append(Cue(speaker, "precursor", onset - lead, onset + 0.15))
+        start = min(turn_end - lead, onset - 0.2)  # overlapping starts still get a lead
+        self.conv.cues.append(Cue(speaker, "precursor", start, onset + 0.15))
 
 
 def generate_conversation(
@@ -272,7 +276,7 @@ def generate_conversation(
         listener = 1 - speaker
         if shift is not None:
             b.conv.transitions.append(shift)
-            b.precursor(speaker, t)
+            b.precursor(speaker, shift.time, t)
         n_ipus = int(rng.geometric(1.0 / s.ipus_per_turn[speaker]))
         for j in range(n_ipus):
             b.breath_before(speaker, t, silent_since[speaker])

@@ -25,6 +25,7 @@ from vapdata.synth.conversation import Conversation
 
 PRECURSOR_MOUTH = 0.5  # mouth opening of a precursor (an in-breath before speaking)
 LIFT_PX = 0.12  # head lift of a precursor, in face heights
+PRECURSOR_RISE_S = 0.3  # a precursor is fully shown this soon after it starts
 NOD_PX = 0.12  # depth of a nod, in face heights
 
 
@@ -66,9 +67,10 @@ def _bump(t: np.ndarray, start: float, end: float) -> np.ndarray:
 
 
 def _precursor_ramp(t: np.ndarray, start: float, end: float) -> np.ndarray:
-    """Rises smoothly from ``start`` to the onset (``end`` - 0.15 s), decays 0.25 s after."""
+    """Rises smoothly over 0.3 s from ``start`` (at most until the onset, ``end`` - 0.15 s),
+    holds until ``end`` and decays over 0.25 s after it."""
     onset = end - 0.15
-    rise = np.clip((t - start) / max(onset - start, 1e-6), 0.0, 1.0)
+    rise = np.clip((t - start) / min(max(onset - start, 1e-6), PRECURSOR_RISE_S), 0.0, 1.0)
     rise = rise * rise * (3 - 2 * rise)
     fall = np.clip(1.0 - (t - end) / 0.25, 0.0, 1.0)
     return np.where(t < end, rise, fall) * (t >= start)
