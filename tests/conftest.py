@@ -29,25 +29,24 @@ def fixtures_dir() -> Path:
     return SHARED_FIXTURES
 
 
+def _fixture_path(fixtures_dir: Path, *parts: str) -> Path:
+    """A path inside the real fixtures, or skip the test when this clone lacks it."""
+    path = fixtures_dir.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"fixtures/{'/'.join(parts)} not present")
+    return path
+
+
 @pytest.fixture(scope="session")
 def noxi_va_dir(fixtures_dir: Path) -> Path:
-    path = fixtures_dir / "noxi_va"
-    if not path.is_dir():
-        pytest.skip("fixtures/noxi_va not present")
-    return path
+    return _fixture_path(fixtures_dir, "noxi_va")
 
 
 @pytest.fixture(scope="session")
 def grid_dir(fixtures_dir: Path) -> Path:
-    path = fixtures_dir / "grid"
-    if not path.is_dir():
-        pytest.skip("fixtures/grid not present")
-    return path
+    return _fixture_path(fixtures_dir, "grid")
 
 
 @pytest.fixture(scope="session")
 def talknet_keys_path(fixtures_dir: Path) -> Path:
-    path = fixtures_dir / "talknet" / "talknet_keys.json"
-    if not path.is_file():
-        pytest.skip("fixtures/talknet/talknet_keys.json not present")
-    return path
+    return _fixture_path(fixtures_dir, "talknet", "talknet_keys.json")
