@@ -1,11 +1,15 @@
 """Audio-only vs video-only vs audio-visual tiny MM-VAP on a synthetic corpus, same budget.
 
-    vapdata demo --out demo --sessions 12 --minutes 2
-    python tools/exp_modalities.py --shards demo/shards --out runs/modalities [--set k=v ...]
+    vapdata demo --out demo --sessions 20 --minutes 2
+    python tools/exp_modalities.py --shards demo/shards --out runs/modalities \
+        [--modalities audio,av] [--splits test,val] [--set k=v ...]
 
 Each modality trains with the same config, seed, epochs and steps (`model.modality`
 blanks the faces for audio-only and silences the audio for video-only), is evaluated on
-the test split, and the event metrics are printed side by side (markdown). The
+the chosen splits (default test; val adds the validation sessions, untuned, since the
+synthetic test split holds few shifts), and the event metrics are printed side by side
+(markdown, also written to OUT/modalities.md). Modalities already trained or evaluated
+under OUT are reused, so separate processes can train one modality each. The
 synthetic corpus carries visual cues before turn shifts, so audio-visual should beat
 audio-only on shift prediction.
 """
@@ -23,31 +27,56 @@ from vapmodel.train import DONE_FILE, train
 MODALITIES = ("audio", "video", "av")
 
 
-def run_modality(modality: str, args: argparse.Namespace) -> dict:
+def run_modality(modality: str, args: argparse.Namespace) -> dict[str, dict]:
+    """Train one modality (or reuse its finished run) and its event report per split."""
     run_dir = args.out / modality
-    report_path = run_dir / "eval_test.json"
-    if report_path.is_file():
-        return json.loads(report_path.read_text())
     config = load_config(args.config, [*args.overrides, f"model.modality={modality}"])
     if not (run_dir / DONE_FILE).is_file():
         train(config, args.shards, run_dir, resume=(run_dir / "checkpoints" / "last.ckpt").is_file(),
               progress=not args.no_progress)  # fmt: skip
-    report = evaluate_run(run_dir, args.shards, "test", progress=not args.no_progress)
+    return {split: evaluate_split(run_dir, split, args) for split in args.splits}
+
+
+def evaluate_split(run_dir: Path, split: str, args: argparse.Namespace) -> dict:
+    """The run's event report on one split, cached as RUN/eval_<split>.json."""
+    report_path = run_dir / f"eval_{split}.json"
+    if report_path.is_file():
+        return json.loads(report_path.read_text())
+    report = evaluate_run(run_dir, args.shards, split, progress=not args.no_progress)
     write_json(report_path, report)
     return report
 
 
 def table(reports: dict[str, dict]) -> str:
+    """Markdown: one column per modality; F1 and balanced accuracy at 0.5 and tuned, supports."""
     lines = ["| event | metric | " + " | ".join(reports) + " |", "|---|---|" + "---|" * len(reports)]
     for name in EVENT_TYPES:
-        for metric in ("f1", "balanced_accuracy"):
-            cells = [_fmt(r[name][metric]) for r in reports.values()]
-            lines.append(f"| {name} | {metric} | " + " | ".join(cells) + " |")
-        tuned = [_fmt(r[name].get("tuned", {}).get("f1")) for r in reports.values()]
-        lines.append(f"| {name} | tuned f1 | " + " | ".join(tuned) + " |")
-    support = [str(sum(r["shift_prediction"]["support"])) for r in reports.values()]
-    lines.append("| shift_prediction | support | " + " | ".join(support) + " |")
+        for label, pick in ROWS:
+            cells = [_fmt(pick(r[name])) for r in reports.values()]
+            lines.append(f"| {name} | {label} | " + " | ".join(cells) + " |")
+        support = ["/".join(str(n) for n in r[name]["support"]) for r in reports.values()]
+        lines.append(f"| {name} | support (per class) | " + " | ".join(support) + " |")
     return "\n".join(lines) + "\n"
+
+
+ROWS = (
+    ("f1", lambda e: e["f1"]),
+    ("balanced_accuracy", lambda e: e["balanced_accuracy"]),
+    ("tuned f1", lambda e: e.get("tuned", {}).get("f1")),
+    ("tuned balanced_accuracy", lambda e: e.get("tuned", {}).get("balanced_accuracy")),
+)
+
+
+def verdicts(reports: dict[str, dict]) -> list[str]:
+    """Audio-visual vs audio-only on shift prediction, one line per metric."""
+    lines = []
+    for label, pick in ROWS:
+        av, audio = (pick(reports[m]["shift_prediction"]) for m in ("av", "audio"))
+        if av is None or audio is None:
+            continue
+        verdict = "audio-visual better" if av > audio else "audio-visual NOT better"
+        lines.append(f"shift prediction {label}: audio-visual {_fmt(av)} vs audio-only {_fmt(audio)}: {verdict}")
+    return lines
 
 
 def _fmt(value) -> str:
@@ -61,19 +90,20 @@ def main() -> None:
     parser.add_argument("--config", default="tiny")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--modalities", default=",".join(MODALITIES), help="subset to run, e.g. audio,av")
+    parser.add_argument("--splits", default="test", help="splits to evaluate on, e.g. test,val")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args()
+    args.splits = args.splits.split(",")
     chosen = [m for m in MODALITIES if m in args.modalities.split(",")]
-    reports = {m: run_modality(m, args) for m in chosen}
-    text = table(reports)
+    runs = {m: run_modality(m, args) for m in chosen}
+    text = ""
+    for split in args.splits:
+        reports = {m: runs[m][split] for m in chosen}
+        text += f"\n### {split} split\n\n" + table(reports)
+        if {"av", "audio"} <= set(reports):
+            text += "\n" + "\n".join(verdicts(reports)) + "\n"
     (args.out / "modalities.md").write_text(text)
     print(text)
-    if {"av", "audio"} <= set(reports):
-        for metric in ("f1", "balanced_accuracy"):
-            av, audio = (reports[m]["shift_prediction"][metric] for m in ("av", "audio"))
-            verdict = "audio-visual better" if (av or 0) > (audio or 0) else "audio-visual NOT better"
-            print(f"shift prediction {metric}: audio-visual {_fmt(av)} vs audio-only {_fmt(audio)}: {verdict}")
-
 
 if __name__ == "__main__":
     main()
