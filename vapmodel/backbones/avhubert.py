@@ -37,6 +37,7 @@ from vapmodel.backbones.checkpoints import (
     CheckpointError,
     load_checkpoint,
     load_state_dict_strict,
+    state_dict_of,
     sub_state_dict,
 )
 
@@ -310,11 +311,7 @@ def avhubert_weights(checkpoint: Mapping) -> dict[str, Tensor]:
     ``state_dict`` (Lightning, ``model.encoder.video_model[.w2v_model].``) and a bare
     state dict; the prefix is found from the frontend's first convolution.
     """
-    state = checkpoint
-    for key in ("model", "state_dict"):
-        if isinstance(checkpoint.get(key), Mapping):
-            state = checkpoint[key]
-            break
+    state = state_dict_of(checkpoint, containers=("model", "state_dict"))
     anchor = "feature_extractor_video.resnet.frontend3D.0.weight"
     prefixes = [key[: -len(anchor)] for key in state if key.endswith(anchor)]
     if len(prefixes) != 1:

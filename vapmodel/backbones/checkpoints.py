@@ -117,6 +117,18 @@ def load_checkpoint(path: str | Path) -> Any:
     )
 
 
+def state_dict_of(
+    checkpoint: Any, containers: tuple[str, ...] = ("weights", "state_dict", "model")
+) -> dict[str, Any]:
+    """The tensor dict inside a loaded checkpoint: the first of ``containers`` that holds a
+    mapping (CPC_audio ``weights``, Lightning ``state_dict``, fairseq ``model``), else itself."""
+    if isinstance(checkpoint, Mapping):
+        for key in containers:
+            if isinstance(checkpoint.get(key), Mapping):
+                return dict(checkpoint[key])
+    return dict(checkpoint)
+
+
 def sub_state_dict(state: Mapping[str, Any], prefix: str) -> dict[str, Any]:
     """The entries of ``state`` under ``prefix``, with the prefix removed."""
     return {key[len(prefix):]: value for key, value in state.items() if key.startswith(prefix)}

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from vapmodel.backbones.base import SAMPLES_PER_FRAME, Backbone
 from vapmodel.backbones.causal import CausalConv1d, CausalConv3d, causal_attention_mask, set_causal
-from vapmodel.backbones.checkpoints import load_checkpoint, load_state_dict_strict
+from vapmodel.backbones.checkpoints import load_checkpoint, load_state_dict_strict, state_dict_of
 
 CPC_DOWNSAMPLING = 160  # audio samples per CPC frame (100 Hz at 16 kHz)
 CPC_FRAMES_PER_VIDEO_FRAME = SAMPLES_PER_FRAME // CPC_DOWNSAMPLING  # 4
@@ -247,7 +247,7 @@ class CPCResNet(Backbone):
         if cpc_weights is not None:
             load_state_dict_strict(model.cpc, cpc_weights, source=str(cpc_path))
         if r3d_path is not None:
-            load_state_dict_strict(model.resnet, _state_dict_of(load_checkpoint(r3d_path)), source=str(r3d_path))
+            load_state_dict_strict(model.resnet, state_dict_of(load_checkpoint(r3d_path)), source=str(r3d_path))
         return model
 
     def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
@@ -272,7 +272,7 @@ class CPCResNet(Backbone):
 def read_cpc_checkpoint(path: str | Path) -> tuple[dict, dict[str, Tensor]]:
     """Sizes and weights from a CPC_audio checkpoint (``{"config", "weights"}``) or a state dict."""
     checkpoint = load_checkpoint(path)
-    weights = _state_dict_of(checkpoint)
+    weights = state_dict_of(checkpoint)
     stored = checkpoint.get("config", {}) if isinstance(checkpoint, Mapping) else {}
     sizes = {}
     for ours, theirs in (("cpc_hidden", "hiddenEncoder"), ("cpc_context", "hiddenGar"),
@@ -283,11 +283,3 @@ def read_cpc_checkpoint(path: str | Path) -> tuple[dict, dict[str, Tensor]]:
         sizes["cpc_hidden"] = weights["gEncoder.conv0.weight"].shape[0]
     return sizes, weights
 
-
-def _state_dict_of(checkpoint) -> dict[str, Tensor]:
-    """The tensor dict inside a checkpoint: ``weights``, ``state_dict``, ``model`` or itself."""
-    if isinstance(checkpoint, Mapping):
-        for key in ("weights", "state_dict", "model"):
-            if isinstance(checkpoint.get(key), Mapping):
-                return dict(checkpoint[key])
-    return dict(checkpoint)
