@@ -63,6 +63,20 @@ def test_channel_choice_and_mixdown(tmp_path):
         load_audio(path, channel=2)
 
 
+def test_six_channel_mixdown_is_a_named_warning(tmp_path, caplog):
+    path = tmp_path / "surround.wav"
+    voice = tone(300, 16000, 0.5, 0.5)
+    sf.write(path, np.stack([voice] + [np.zeros_like(voice)] * 5, axis=1), 16000)
+    with caplog.at_level("WARNING", logger="vapdata.media.audio"):
+        mix, stats = load_audio(path)
+    assert np.abs(mix).max() == pytest.approx(0.5 / 6, rel=1e-2)  # mixed, not silence
+    assert stats.channels == 6 and len(stats.warnings) == 1
+    assert str(path) in stats.warnings[0] and "6 audio channels" in stats.warnings[0]
+    assert stats.to_json()["warnings"] == list(stats.warnings)
+    assert stats.warnings[0] in caplog.text
+    assert load_audio(path, channel=0)[1].warnings == ()  # a chosen channel is no mixdown
+
+
 def test_streaming_blocks_are_bounded_and_equal_the_whole(tmp_path):
     path = tmp_path / "long.wav"
     sf.write(path, tone(200, 48000, 5.0), 48000, subtype="PCM_24")

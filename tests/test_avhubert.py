@@ -4,7 +4,6 @@ equivalence with a literal re-implementation of fairseq's forward, causality, si
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import types
 
@@ -12,6 +11,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from vapdata.faces.crop import DEFAULT_CROP, mouth_roi
 from vapmodel.backbones.avhubert import (
     AVHUBERT_SIZES,
     AVHubertDims,
@@ -20,6 +20,7 @@ from vapmodel.backbones.avhubert import (
     mouth_rois,
 )
 from vapmodel.backbones.checkpoints import CheckpointError, SkippedObject, load_checkpoint
+from vapmodel.backbones.streaming import StreamState, set_context_frames
 
 DIMS = AVHubertDims(width=64, layers=2, heads=2, ffn=96, conv_pos=8, conv_pos_groups=4, resnet_channels=4)
 FRAMES = 6
@@ -113,19 +114,18 @@ def fairseq_forward(state: dict[str, torch.Tensor], mouths: torch.Tensor, heads:
 
 def with_fake_fairseq(save):
     """Run ``save`` while a fake ``fairseq`` module provides config classes to pickle."""
-
     class FairseqConfig:
         def __init__(self):
             self.model = {"_name": "av_hubert", "encoder_layers": 2}
 
     class Payload:
-        """An object whose unpickling would create a directory: must never run."""
+        """An object whose unpickling would create a file: must never run."""
 
         def __init__(self, target):
             self.target = target
 
         def __reduce__(self):
-            return os.mkdir, (self.target,)
+            return open, (self.target, "w")  # os.* would be refused outright by torch
 
     names = ("fairseq", "fairseq.dataclass", "fairseq.dataclass.configs")
     assert not any(name in sys.modules for name in names)
@@ -260,7 +260,7 @@ def test_mouth_rois_crop_the_lower_centre_and_normalise():
     faces = torch.full((1, 2, 112, 112), 0.421 * 255)
     faces[0, 0, 70:87, 48:65] = 255.0  # a bright patch around the mouth position (0.70, 0.50)
     faces[0, 1, :40] = 0.0  # eyes and forehead: outside the mouth region
-    mouths = mouth_rois(faces)
+    mouths = mouth_rois(faces, roi=(0.70, 0.50, 0.50))
     assert mouths.shape == (1, 2, 88, 88)
     assert mouths[0, 0, 44, 44] == pytest.approx((1 - 0.421) / 0.165, abs=1e-4)
     assert mouths[0, 0, :10].abs().max() < 1e-4 and mouths[0, 0, :, :10].abs().max() < 1e-4
@@ -268,6 +268,7 @@ def test_mouth_rois_crop_the_lower_centre_and_normalise():
     assert mouth_rois(faces, roi=(0.5, 0.5, 1.0)).shape == (1, 2, 88, 88)
     with pytest.raises(ValueError, match="does not fit"):
         mouth_rois(faces, roi=(0.9, 0.5, 0.5))
+    torch.testing.assert_close(mouth_rois(faces), mouth_rois(faces, roi=mouth_roi(DEFAULT_CROP)))
 
 
 def test_real_sizes_match_published_parameter_counts():
@@ -279,3 +280,23 @@ def test_real_sizes_match_published_parameter_counts():
         width = AVHUBERT_SIZES[size].width
         count = sum(p.numel() for p in encoder.parameters()) + 105 * width
         assert abs(count - published) / published < 0.005, (size, count)
+
+
+def test_causal_encoder_streams_frame_by_frame_within_its_context(state):
+    encoder = AVHubertVisualEncoder(DIMS, causal=True).eval()
+    encoder.load_state_dict(state)
+    set_context_frames(encoder, 4)
+    mouths = torch.randn(2, 24, 88, 88, generator=torch.Generator().manual_seed(5))
+    stream, steps = StreamState(), []
+    with torch.no_grad():
+        whole = encoder(mouths)
+        with stream.active():
+            for t in range(24):
+                steps.append(encoder(mouths[:, t : t + 1]))
+        early_changed = mouths.clone()
+        early_changed[:, :4] = 0
+        changed = encoder(early_changed)
+    torch.testing.assert_close(torch.cat(steps, 1), whole, atol=1e-5, rtol=0)
+    # the look-back is bounded: 4 (3D stem) + conv_pos // 2 + layers × (context − 1) = 14 frames here
+    torch.testing.assert_close(changed[:, 4 + 14 :], whole[:, 4 + 14 :], atol=1e-5, rtol=0)
+    assert not torch.allclose(changed[:, 4:8], whole[:, 4:8])

@@ -8,125 +8,28 @@ index, so alignment, masks and VA can be checked exactly; end-to-end tests build
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ABSENT, FAST, MEDIA, SEGMENTS, FakeMedia, build, fake_crop_box, make_session
 
 from vapdata.build import (
     BuildConfig,
     RollingBuffer,
-    build_corpus,
     build_session,
+    input_fingerprint,
     select_part,
 )
+from vapdata.cli import COMMANDS
 from vapdata.cli import main as vapdata_main
-from vapdata.index import read_index, read_index_file
-from vapdata.session import Session, Speaker
-from vapdata.shards import (
-    CROP_SIZE,
-    NO_FACE_GREY,
-    ChunkLayout,
-    iter_shard_chunks,
-    session_shards,
-)
-from vapmodel.objective import segments_to_va
-
-FAST = BuildConfig(chunk_s=8.0, window_s=4.0, stride_s=0.5, face_preset="ultrafast")
-SEGMENTS = ([(0.5, 2.0), (6.1, 9.3)], [(2.2, 5.9), (10.0, 11.5)])
-ABSENT = range(100, 140)  # speaker B has no face on these frames
-
-
-@dataclass
-class FakeVA:
-    segments: tuple
-    source: str = "fake"
-    notes: tuple = ()
-
-    def frames(self, frame_hz, duration_s):
-        return segments_to_va(self.segments, duration_s, frame_hz)
-
-    def to_json(self):
-        return {k: [list(s) for s in track] for k, track in zip("ab", self.segments)}
-
-
-@dataclass
-class FakeFace:
-    crop: np.ndarray
-    present: bool
-
-
-class FakeFaces:
-    """Face frames whose pixel value is the frame index mod 200; B has a gap."""
-
-    def __init__(self, speaker: int, n_frames: int, shift: int) -> None:
-        self.speaker, self.n_frames, self.shift = speaker, n_frames, shift
-        self.stats = {"coverage": 1.0 if speaker == 0 else 1 - len(ABSENT) / n_frames}
-
-    def __iter__(self):
-        for index in range(self.n_frames):
-            source = index + self.shift
-            present = not (self.speaker == 1 and index in ABSENT)
-            crop = np.full((CROP_SIZE, CROP_SIZE), 20 + source % 200, np.uint8)
-            yield FakeFace(crop if present else np.full_like(crop, NO_FACE_GREY), present)
-
-
-class FakeMedia:
-    """SessionMedia with known streams: audio sample value encodes its frame index."""
-
-    def __init__(self, duration_a=12.4, duration_b=12.9, video=12.0, fail_at_s=None):
-        self.durations_s = {"audio_a": duration_a, "audio_b": duration_b,
-                            "video_a": video, "video_b": video}
-        self.fail_at_s = fail_at_s
-
-    def durations(self):
-        return dict(self.durations_s)
-
-    def va(self, duration_s):
-        return FakeVA(SEGMENTS)
-
-    def audio_blocks(self, speaker):
-        total = int(self.durations_s[f"audio_{'ab'[speaker]}"] * 16000)
-
-        def blocks():
-            for start in range(0, total, 7000):  # blocks not aligned with frames or chunks
-                if self.fail_at_s is not None and start > self.fail_at_s * 16000:
-                    raise OSError("simulated read error in the middle of the session")
-                index = np.arange(start, min(start + 7000, total)) // 640
-                yield ((index % 100) / 1000.0 + speaker * 0.5).astype(np.float32)
-
-        return blocks(), lambda: {"silent": False, "clipped_fraction": 0.0}
-
-    def faces(self, speaker, n_frames, shift_s):
-        return FakeFaces(speaker, n_frames, int(round(shift_s * 25)))
-
-    def detector_info(self):
-        return {"name": "fake"}
-
-
-def make_session(root: Path, number: int, language: str = "en") -> Session:
-    """A Session whose files exist (for fingerprints); the media come from FakeMedia."""
-    folder = root / f"s{number:03d}"
-    folder.mkdir(parents=True, exist_ok=True)
-    speakers = []
-    for role in ("expert", "novice"):
-        audio = folder / f"{role}.audio.wav"
-        audio.write_bytes(b"fake")
-        speakers.append(Speaker(role=role, audio=audio))
-    return Session(f"fake/{number:03d}", "fake", folder.name, folder, "A", tuple(speakers), language)
-
-
-MEDIA: dict[str, FakeMedia] = {}
-
-
-def fake_builder(session, out_dir, config, progress):
-    return build_session(session, out_dir, config, MEDIA.get(session.id, FakeMedia()), progress=False)
-
-
-def build(sessions, out, **kwargs):
-    return build_corpus(sessions, out, kwargs.pop("config", FAST), progress=False,
-                        builder=fake_builder, **kwargs)
+from vapdata.cliutil import build_parser
+from vapdata.commands.build import config_from_args
+from vapdata.constants import NO_FACE_GREY
+from vapdata.index import FORMAT1_FACE_LOOKAHEAD, face_lookahead_of, read_index, read_index_file
+from vapdata.shards import ChunkLayout, iter_shard_chunks, session_shards
+from vapdata.synth import synthesize_corpus
+from vapdata.va import segments_to_va
 
 
 @pytest.fixture()
@@ -173,6 +76,51 @@ def test_mask_marks_frames_without_a_face(fake_build):
             assert np.abs(chunk.faces[1][~expected].astype(int) - NO_FACE_GREY).max() <= 2
 
 
+def test_crop_boxes_preset_and_look_ahead_are_recorded(fake_build, tmp_path):
+    sessions, shards, _ = fake_build
+    for chunk in chunks_of(shards, "fake/001"):
+        frames = chunk.start_frame + np.arange(chunk.n_frames)
+        expected = np.array([fake_crop_box(f) for f in frames], np.float32)
+        np.testing.assert_array_equal(chunk.boxes[:, 0], expected)
+        absent = np.isin(frames, list(ABSENT))
+        assert np.isnan(chunk.boxes[absent, 1]).all()
+        np.testing.assert_array_equal(chunk.boxes[~absent, 1], expected[~absent])
+        assert chunk.meta["format_version"] == 2 and chunk.meta["face_lookahead"] == 0
+        assert chunk.meta["crop"]["preset"] == "talknet"
+    entry = read_index(shards)[0]
+    assert entry.extra["crop"] == "talknet" and face_lookahead_of(shards) == 0
+    config = BuildConfig(**{**FAST.__dict__, "crop": "box", "face_lookahead": 18})
+    build(sessions[:1], tmp_path / "ahead", config=config)
+    assert face_lookahead_of(tmp_path / "ahead") == 18
+    assert chunks_of(tmp_path / "ahead", "fake/001")[0].meta["crop"]["preset"] == "box"
+    with pytest.raises(ValueError, match="talknet, box, head"):
+        BuildConfig(crop="tight")
+
+
+def test_crop_and_look_ahead_flags_reach_the_build_config(tmp_path, capsys):
+    parser = build_parser("vapdata", "", COMMANDS, ["build"])
+    argv = ["build", "noxi", "--root", str(tmp_path), "--crop", "box", "--face-lookahead", "5"]
+    config = config_from_args(parser.parse_args(argv))
+    assert config.crop == "box" and config.face_lookahead == 5
+    assert config_from_args(parser.parse_args(argv[:4])).crop == "talknet"
+    for bad in (["--crop", "tight"], ["--face-lookahead", "-1"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv[:4] + bad)
+    assert "--crop" in capsys.readouterr().err
+
+
+def test_format_1_index_counts_as_the_former_look_ahead(fake_build):
+    _, shards, _ = fake_build
+    path = shards / "index.jsonl"
+    records = [json.loads(line) for line in path.read_text().splitlines()]
+    for record in records:  # what a format-1 build wrote
+        record.update(format_version=1)
+        record.pop("face_lookahead")
+        record.pop("crop")
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    assert face_lookahead_of(shards) == FORMAT1_FACE_LOOKAHEAD == 18
+
+
 def test_va_frames_and_segments_match_the_source(fake_build):
     _, shards, _ = fake_build
     reference = segments_to_va(SEGMENTS, 12.0, 25)
@@ -194,12 +142,12 @@ def test_every_window_is_recoverable_from_exactly_one_chunk(fake_build):
     seen = []
     for chunk in chunks:
         span = layout.chunks(n_frames)[chunk.meta["chunk_index"]]
-        for window, offset in layout.windows_in_chunk(span, n_frames):
+        for offset in layout.windows_in_chunk(span):
             cut = chunk.va[offset : offset + layout.window_frames]
-            start = layout.window_start_frame(window)
+            start = span.start_frame + offset
             assert (cut == reference[start : start + layout.window_frames]).all()
-            seen.append(window)
-    assert seen == list(range(layout.n_windows(n_frames)))
+            seen.append(start)
+    assert seen == [layout.window_start_frame(j) for j in range(layout.n_windows(n_frames))]
 
 
 def test_av_shift_is_applied_to_the_video_only_when_asked(tmp_path):
@@ -250,6 +198,14 @@ def test_rerun_skips_unchanged_rebuilds_changed_and_force(fake_build):
     assert [r["status"] for r in forced.records] == ["ok", "ok"]
     new_config = build(sessions, shards, config=BuildConfig(**{**FAST.__dict__, "face_crf": 30}))
     assert [r["status"] for r in new_config.records] == ["ok", "ok"]
+
+
+def test_input_fingerprint_does_not_depend_on_how_the_root_is_spelled(tmp_path, monkeypatch):
+    absolute = make_session(tmp_path / "corpus", 1)
+    monkeypatch.chdir(tmp_path)
+    relative = make_session(Path("corpus"), 1)
+    assert not relative.speakers[0].audio.is_absolute()
+    assert input_fingerprint(relative) == input_fingerprint(absolute)
 
 
 def test_killed_build_leaves_no_complete_looking_shard_and_resumes(tmp_path):
@@ -312,8 +268,6 @@ def test_parallel_jobs_build_the_same_bytes(tmp_path, fake_build):
 
 
 def synth_corpus(root: Path, layout: str, sessions: int, minutes: float) -> Path:
-    from vapdata.synth import synthesize_corpus
-
     synthesize_corpus(root, sessions=sessions, minutes=minutes, layout=layout, seed=3,
                       drop_file=False, progress=False)
     return root

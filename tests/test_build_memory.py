@@ -12,9 +12,9 @@ from __future__ import annotations
 import tracemalloc
 
 import pytest
+from helpers import FakeMedia, make_session
 
-import vapdata.build as build_module
-from tests.test_build import FakeMedia, make_session
+import vapdata.build.session_build as build_module
 from vapdata.build import BuildConfig
 
 CONFIG = BuildConfig(chunk_s=8.0, window_s=4.0, stride_s=0.5)

@@ -1,4 +1,5 @@
-"""Shared causal building blocks: convolutions, cumulative layer norm, attention masks."""
+"""Shared causal building blocks: convolutions, cumulative layer norm, attention masks, and
+their bounded, incremental forms (vapmodel.backbones.streaming)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,14 @@ from vapmodel.backbones.causal import (
     cumulative_mean,
     pad_time,
     set_causal,
+)
+from vapmodel.backbones.streaming import (
+    StreamState,
+    attention_mask,
+    cached_attention,
+    running_max,
+    set_context_frames,
+    with_history,
 )
 
 
@@ -141,3 +150,107 @@ def test_set_causal_switches_every_block():
     assert [m.causal for m in model] == [False, False, False]
     set_causal(model, True)
     assert [m.causal for m in model] == [True, True, True]
+
+
+# ---------------------------------------------------------------- bounded and incremental
+
+
+def in_chunks(module: nn.Module, x: torch.Tensor, sizes: list[int], dim: int = -1) -> torch.Tensor:
+    """``module`` fed ``x`` chunk by chunk along ``dim`` in one stream."""
+    state, outputs, start = StreamState(), [], 0
+    with torch.no_grad(), state.active():
+        for size in sizes:
+            outputs.append(module(x.narrow(dim, start, size)))
+            start += size
+    assert start == x.shape[dim]
+    return torch.cat(outputs, dim)
+
+
+def test_windowed_mean_and_max_see_the_last_window_only():
+    x = torch.randn(2, 3, 40) * 100 + 1000  # large offset: float64 sums keep windows exact
+    expected = torch.stack([x[..., max(0, t - 4) : t + 1].mean(-1) for t in range(40)], dim=-1)
+    torch.testing.assert_close(cumulative_mean(x, dim=-1, window=5), expected)
+    peaks = torch.stack([x[0, :, max(0, t - 4) : t + 1].amax(-1) for t in range(40)], dim=-1)
+    torch.testing.assert_close(running_max(x[0], window=5), peaks, rtol=0, atol=0)
+    torch.testing.assert_close(running_max(x[0]), x[0].cummax(-1).values)
+
+
+def test_bounded_layer_norm_uses_the_last_window_of_frames():
+    torch.manual_seed(0)
+    norm = GlobalLayerNorm(4, causal=True, rate=2)
+    set_context_frames(norm, 3)  # 3 video frames = 6 frames of this layer
+    x = torch.randn(1, 4, 20)
+    with torch.no_grad():
+        out = norm(x)
+        for t in range(20):
+            window = x[..., max(0, t - 5) : t + 1]
+            mean = window.mean(dim=(1, 2), keepdim=True)
+            var = window.pow(2).mean(dim=(1, 2), keepdim=True) - mean.pow(2)
+            expected = norm.gamma[..., 0] * (x[..., t] - mean[..., 0]) / torch.sqrt(var[..., 0] + 1e-8) + norm.beta[..., 0]
+            torch.testing.assert_close(out[..., t], expected, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(in_chunks(norm, x, [1, 3, 1, 7, 8]), out, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize(
+    ("conv", "shape", "dim", "sizes"),
+    [
+        (CausalConv1d(3, 4, 5, padding=2), (2, 3, 24), -1, [1, 1, 5, 17]),
+        (CausalConv1d(3, 4, 10, stride=5, padding=3), (1, 3, 40), -1, [5, 10, 25]),
+        (CausalConv2d(2, 3, 3, stride=2, padding=1), (1, 2, 5, 16), -1, [2, 4, 10]),
+        (CausalConv3d(1, 2, (5, 3, 3), padding=(2, 1, 1)), (1, 1, 9, 6, 6), 2, [1, 2, 6]),
+    ],
+)
+def test_causal_convolutions_stream_chunk_by_chunk(conv, shape, dim, sizes):
+    torch.manual_seed(0)
+    x = torch.randn(*shape)
+    with torch.no_grad():
+        offline = conv(x)
+    torch.testing.assert_close(in_chunks(conv, x, sizes, dim), offline, atol=1e-5, rtol=0)
+
+
+def test_streamed_strided_convolution_needs_whole_stride_blocks():
+    conv = CausalConv1d(1, 1, 4, stride=2, padding=1)
+    with StreamState().active(), pytest.raises(ValueError, match="whole stride blocks of 2"):
+        conv(torch.zeros(1, 1, 3))
+
+
+def test_attention_mask_bounds_context_and_aligns_queries_to_their_key_frames():
+    # two queries per key frame (50 Hz over 25 Hz): query q belongs to key frame 2 + q // 2
+    allowed = attention_mask(2 + torch.arange(4) // 2, 4, context=2)
+    assert allowed.tolist() == [[False, True, True, False], [False, True, True, False],
+                                [False, False, True, True], [False, False, True, True]]
+    slopes = torch.tensor([0.5])
+    bias = attention_mask(torch.arange(3), 3, context=2, slopes=slopes)[0]
+    assert bias[2, 1] == -0.5 and bias[2, 2] == 0 and bias[2, 0] == float("-inf")
+    both_ways = attention_mask(torch.arange(3), 3, context=2, causal=False)
+    assert both_ways[0, 1] and not both_ways[0, 2]
+
+
+def test_cached_attention_keeps_only_the_context_and_equals_the_full_pass():
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(1, 2, 30, 8) for _ in range(3))
+    owner = object()
+    offline = cached_attention(owner, q, k, v, context=6)
+    state, outputs = StreamState(), []
+    with state.active():
+        for start, size in ((0, 1), (1, 4), (5, 1), (6, 24)):
+            part = slice(start, start + size)
+            outputs.append(cached_attention(owner, q[:, :, part], k[:, :, part], v[:, :, part], context=6))
+    torch.testing.assert_close(torch.cat(outputs, 2), offline, atol=1e-6, rtol=0)
+
+
+def test_unbounded_layers_refuse_to_stream_and_streams_are_independent():
+    with StreamState().active(), pytest.raises(ValueError, match="no context limit"):
+        with_history(GlobalLayerNorm(2), torch.zeros(1, 2, 1), dim=-1, keep=None)
+    conv = CausalConv1d(1, 1, 3, padding=1)
+    x = torch.randn(1, 1, 6)
+    first, second = StreamState(), StreamState()
+    with torch.no_grad():
+        with first.active():
+            conv(x[..., :3])
+        with second.active():
+            fresh = conv(x[..., 3:])  # a new stream starts from zeros, not from `first`
+        with first.active():
+            continued = conv(x[..., 3:])
+        torch.testing.assert_close(continued, conv(x)[..., 3:])
+        torch.testing.assert_close(fresh, conv(x[..., 3:]))

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from vapmodel.config import Config, ConfigError, load_config, packaged_configs
+from vapmodel.backbone_names import BACKBONES
+from vapmodel.config import BACKBONE_CONFIGS, Config, ConfigError, load_config, packaged_configs
 
 
 def test_every_packaged_config_loads() -> None:
@@ -56,3 +57,45 @@ def test_resolved_config_round_trips_through_yaml(tmp_path) -> None:
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(config.to_dict()))
     assert load_config(path) == config
+
+
+def test_every_backbone_name_has_a_packaged_config() -> None:
+    assert set(BACKBONE_CONFIGS) == set(BACKBONES)
+    assert set(BACKBONE_CONFIGS.values()) <= set(packaged_configs())
+
+
+@pytest.mark.parametrize(("backbone", "lora", "batch"), [("talknet", (16, 16), 8), ("whisper_flamingo", (32, 64), 4),
+                                                         ("cpc_resnet", (None, None), 8)])
+def test_backbone_flag_means_that_backbones_packaged_config(backbone: str, lora: tuple, batch: int) -> None:
+    config = load_config(None, backbone=backbone)
+    assert config.to_dict() == load_config(BACKBONE_CONFIGS[backbone]).to_dict()
+    assert (config.model.lora_r, config.model.lora_alpha, config.data.batch_size) == (*lora, batch)
+    assert config.backbone.name == backbone
+
+
+def test_a_config_for_another_backbone_takes_the_backbones_own_settings() -> None:
+    config = load_config("talknet", backbone="whisper_flamingo")
+    assert config.backbone.name == "whisper_flamingo" and "checkpoint" not in config.backbone.options
+    assert (config.model.lora_r, config.model.lora_alpha, config.data.batch_size) == (32, 64, 4)
+    tiny = load_config("tiny", ["model.lora_r=8", "data.batch_size=2"], backbone="cpc_resnet")
+    assert tiny.backbone.options["size"] == "tiny" and tiny.model.dim == 32  # the rest of --config stays
+    assert (tiny.model.finetune, tiny.model.lora_r, tiny.data.batch_size) == ("frozen", 8, 2)  # --set wins
+    assert load_config("tiny", backbone="talknet").to_dict() == load_config("tiny").to_dict()
+    with pytest.raises(ConfigError, match="unknown backbone"):
+        load_config(None, backbone="wav2vec")
+
+
+@pytest.mark.parametrize(("name", "lora"), [("paper_talknet", (16, 16)), ("paper_whisper_flamingo", (32, 64)),
+                                            ("paper_cpc_resnet", (None, None))])
+def test_paper_profiles_hold_the_papers_settings(name: str, lora: tuple) -> None:
+    config = load_config(name)
+    assert config.model.causal is False and config.train.epochs == 8
+    assert config.train.lr == pytest.approx(0.009) and config.train.warmup_frac == 0.0
+    assert (config.model.lora_r, config.model.lora_alpha) == lora
+    assert (config.data.context_s, config.data.stride_s, config.loss.mu) == (10.0, 0.5, pytest.approx(0.1))
+    assert config.model.finetune == ("frozen" if name == "paper_cpc_resnet" else "lora")
+
+
+def test_default_configs_stay_causal() -> None:
+    for name in packaged_configs():
+        assert load_config(name).model.causal is not name.startswith("paper_"), name

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import csv
 import json
+from pathlib import Path
 
 import pytest
 import yaml
@@ -11,7 +13,7 @@ from trees import (
     layout_b_session,
     layout_c_session,
     write_metadata,
-    write_placeholder,
+    write_tiny_video,
     write_wav,
 )
 
@@ -124,9 +126,6 @@ def test_session_numbering_and_sites():
 
 def test_public_session_list_matches_numbering(fixtures_dir, tmp_path):
     """manifests/noxi_sessions.csv and the fixture list agree with NOXI_SITES."""
-    import csv
-    from pathlib import Path
-
     repo = Path(__file__).resolve().parents[1]
     ours = list(csv.DictReader((repo / "manifests" / "noxi_sessions.csv").open()))
     real = list(csv.DictReader((fixtures_dir / "noxi_sessions.csv").open()))
@@ -158,7 +157,7 @@ def test_language_helpers(tmp_path):
 def manifest_tree(tmp_path):
     for name in ("user.wav", "robot.wav"):
         write_wav(tmp_path / "haru_03" / name, 16000, "PCM_16")
-    write_placeholder(tmp_path / "haru_03" / "user.mp4")
+    write_tiny_video(tmp_path / "haru_03" / "user.mp4")
     (tmp_path / "haru_03" / "vad_user.txt").write_text("u 0.1 0.5 [speech]\n")
     (tmp_path / "haru_03" / "vad_robot.txt").write_text("r 0.6 0.9 [speech]\n")
 
@@ -203,7 +202,7 @@ def test_manifest_errors_are_clear(tmp_path):
     with pytest.raises(ManifestError, match="--manifest"):
         discover("edr", tmp_path)
     (tmp_path / "manifest.csv").write_text("session,audio\nx,a.wav\n")
-    with pytest.raises(ManifestError, match="1 speakers"):
+    with pytest.raises(ManifestError, match=r"1 speaker rows \(line 2\)"):
         discover("edr", tmp_path)
     with pytest.raises(ValueError, match="unknown corpus"):
         discover("switchboard", tmp_path)

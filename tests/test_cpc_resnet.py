@@ -7,7 +7,9 @@ import torch
 import torch.nn.functional as F
 
 from vapmodel.backbones.checkpoints import CheckpointError
-from vapmodel.backbones.cpc_resnet import R3D18, CPCResNet, CPCResNetConfig
+from vapmodel.backbones.cpc_resnet import R3D18, CPCContext, CPCResNet, CPCResNetConfig
+from vapmodel.backbones.streaming import StreamState, set_context_frames
+from vapmodel.lora import apply_lora, lora_target_names
 
 T = 6  # video frames in the tiny inputs
 
@@ -195,8 +197,6 @@ def test_training_mode_keeps_batchnorm_statistics_frozen_and_causal():
 
 
 def test_lora_adapts_encoder_convs_and_keeps_new_layers_trainable():
-    from vapmodel.lora import apply_lora, lora_target_names
-
     model = CPCResNet(CPCResNetConfig.tiny())
     targets = lora_target_names(model)
     assert {f"cpc.gEncoder.conv{i}" for i in range(5)} <= set(targets)
@@ -206,3 +206,36 @@ def test_lora_adapts_encoder_convs_and_keeps_new_layers_trainable():
     assert any("lora_" in n for n in trainable)
     assert {"audio_proj.weight", "video_proj.weight"} <= {n.split("base_layer.")[-1] for n in trainable}
     assert not any(n.startswith("cpc.gAR") for n in trainable)
+
+
+def test_causal_context_network_runs_over_the_last_window_only_and_streams():
+    torch.manual_seed(0)
+    context = CPCContext(4, 6, 2, "GRU", window=8).eval()
+    x = torch.randn(2, 40, 4)
+    with torch.no_grad():
+        ours = context(x)
+        expected = torch.stack([context.baseNet(x[:, max(0, t - 7) : t + 1])[0][:, -1] for t in range(40)], dim=1)
+        state, steps = StreamState(), []
+        with state.active():
+            for start in range(0, 40, 4):  # one video frame of CPC frames per step
+                steps.append(context(x[:, start : start + 4]))
+        context.causal = False
+        official = context(x)
+    torch.testing.assert_close(ours, expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(torch.cat(steps, 1), ours, atol=1e-6, rtol=0)
+    assert not torch.allclose(official[:, 8:], ours[:, 8:])  # the official run remembers everything
+
+
+def test_backbone_streams_frame_by_frame():
+    model = CPCResNet(CPCResNetConfig.tiny()).eval()
+    set_context_frames(model, 5)
+    gen = torch.Generator().manual_seed(3)
+    audio = torch.randn(2, 640 * 40, generator=gen) * 0.3
+    faces = torch.randint(0, 256, (2, 40, 112, 112), generator=gen).float()
+    state, steps = StreamState(), []
+    with torch.no_grad():
+        whole = model(audio, faces)
+        with state.active():
+            for t in range(40):
+                steps.append(model(audio[:, 640 * t : 640 * (t + 1)], faces[:, t : t + 1]))
+    torch.testing.assert_close(torch.cat(steps, 1), whole, atol=1e-5, rtol=0)

@@ -2,23 +2,16 @@
 
 from __future__ import annotations
 
-import json
 import random
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import SMALL_LAYOUT, chunk_of, session_arrays, write_test_shards
 
-from vapdata.index import IndexEntry, write_index
-from vapdata.shards import (
-    FORMAT_VERSION,
-    Chunk,
-    ChunkLayout,
-    SessionShardWriter,
-    encode_sample,
-    sample_key,
-)
+from vapdata.constants import SAMPLES_PER_FRAME
+from vapdata.shards import ChunkLayout
 from vapmodel.data import (
     WindowSpec,
     WindowStream,
@@ -29,83 +22,10 @@ from vapmodel.data import (
     shuffle_buffer,
     slot_quota,
     swap_window,
-    window_starts,
 )
 
-SPF = 640  # audio samples per frame
-SMALL_LAYOUT = ChunkLayout(chunk_s=8.0, window_s=4.0, stride_s=0.5)
+SPF = SAMPLES_PER_FRAME
 SMALL_SPEC = WindowSpec(frame_hz=25, context_frames=50, future_frames=50, stride_s=0.5, layout=SMALL_LAYOUT)
-
-
-def session_arrays(n_frames: int, seed: int) -> dict[str, np.ndarray]:
-    """Random session streams whose values encode the frame index (to check window cutting)."""
-    rng = np.random.default_rng(seed)
-    frame_ids = np.arange(n_frames)
-    audio = np.repeat(frame_ids, SPF)[None].repeat(2, 0).astype(np.float32)
-    audio[1] *= -1  # speaker B is negative
-    faces = np.zeros((2, n_frames, 112, 112), np.uint8)
-    faces[0, :, 0, 0] = frame_ids % 256
-    faces[1, :, 0, 0] = 255 - frame_ids % 256
-    va = (rng.random((n_frames, 2)) < 0.4).astype(np.uint8)
-    mask = np.zeros((n_frames, 2), bool)
-    mask[:, 0] = True
-    return {"audio": audio, "faces": faces, "va": va, "mask": mask}
-
-
-def chunk_of(arrays: dict[str, np.ndarray], span, session: str = "synth/s0", language: str = "en") -> Chunk:
-    lo, hi = span.start_frame, span.end_frame
-    meta = {
-        "format_version": FORMAT_VERSION, "session": session, "corpus": session.split("/")[0],
-        "language": language, "chunk_index": span.index, "start_frame": lo, "start_s": span.start_s,
-        "end_s": span.end_s, "n_frames": hi - lo, "frame_hz": 25, "sample_rate": 16000,
-    }
-    return Chunk(
-        key=sample_key(session.replace("/", "-"), span.index),
-        audio=arrays["audio"][:, lo * SPF : hi * SPF], faces=arrays["faces"][:, lo:hi],
-        mask=arrays["mask"][lo:hi], va=arrays["va"][lo:hi], va_segments={"a": [], "b": []}, meta=meta,
-    )
-
-
-def write_test_shards(
-    shards_dir: Path, sessions: dict[str, tuple[int, str]], layout: ChunkLayout = SMALL_LAYOUT, seed: int = 0
-) -> list[IndexEntry]:
-    """Shards + index of random sessions {id: (n_frames, language)}, one shard per session.
-
-    VA is random; audio is noise that is louder while a speaker speaks and each face's
-    brightness follows its VA (plus per-frame jitter), so a model can learn from both.
-    """
-    entries = []
-    for offset, (session, (n_frames, language)) in enumerate(sorted(sessions.items())):
-        rng = np.random.default_rng(seed + offset)
-        arrays = session_arrays(n_frames, seed + offset)
-        loudness = np.repeat(0.05 + 0.4 * arrays["va"].T, SPF, axis=1)
-        arrays["audio"] = (rng.uniform(-1, 1, loudness.shape) * loudness).astype(np.float32)
-        brightness = 60 + 120 * arrays["va"].T + rng.integers(0, 40, arrays["va"].T.shape)
-        arrays["faces"] = np.broadcast_to(brightness[..., None, None], (2, n_frames, 112, 112)).astype(np.uint8)
-        slug = session.replace("/", "-")
-        writer = SessionShardWriter(shards_dir, slug)
-        spans = layout.chunks(n_frames)
-        for span in spans:
-            writer.write(encode_sample(chunk_of(arrays, span, session, language)))
-        shards = writer.commit()
-        segments = {
-            key: [[s / 25, e / 25] for s, e in runs(arrays["va"][:, c])] for c, key in enumerate("ab")
-        }
-        entries.append(IndexEntry(
-            id=session, corpus=session.split("/")[0], language=language, duration_s=n_frames / 25,
-            n_frames=n_frames, va_source="test", va_segments=segments,
-            shards=[{"name": s.name, "sha256": s.sha256, "bytes": s.bytes, "samples": s.samples} for s in shards],
-            n_samples=len(spans),
-        ))
-    write_index(shards_dir, entries)
-    (shards_dir / "build_config.json").write_text(json.dumps({"layout": layout.to_json()}))
-    return entries
-
-
-def runs(x: np.ndarray) -> list[tuple[int, int]]:
-    """[start, end) frame runs of ones."""
-    edges = np.diff(np.concatenate([[0], x.astype(int), [0]]))
-    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
 
 
 def test_windows_cover_every_layout_window_exactly_once() -> None:
@@ -114,7 +34,7 @@ def test_windows_cover_every_layout_window_exactly_once() -> None:
     n_frames = 25 * 200 + 7
     starts = []
     for span in layout.chunks(n_frames):
-        starts += [span.start_frame + s for s in window_starts(span.index, span.start_frame, span.n_frames, spec)]
+        starts += [span.start_frame + s for s in spec.window_starts(span)]
     assert starts == [layout.window_start_frame(j) for j in range(layout.n_windows(n_frames))]
     assert count_windows(n_frames, spec) == layout.n_windows(n_frames)
 
@@ -125,7 +45,7 @@ def test_shorter_windows_than_the_build_are_cut_once_each() -> None:
     starts = [
         span.start_frame + s
         for span in ChunkLayout().chunks(n_frames)
-        for s in window_starts(span.index, span.start_frame, span.n_frames, spec)
+        for s in spec.window_starts(span)
     ]
     assert starts == list(range(0, n_frames - 100 + 1, 25))
 

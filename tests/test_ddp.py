@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_data import write_test_shards
+from helpers import write_test_shards
 
 from vapdata.splits import SplitSession, make_splits, write_splits
 
@@ -21,8 +21,7 @@ import json, sys
 from pathlib import Path
 import lightning as L
 import torch
-from test_model import FrameConvBackbone
-from test_train import OVERRIDES
+from helpers import OVERRIDES, FrameConvBackbone
 from vapmodel.config import load_config
 from vapmodel.train import train
 

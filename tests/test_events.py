@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from helpers import fixture_va
 
-from vapmodel.events import (
+from vapdata.events import (
     EVENT_KEYS,
     EventConfig,
     balance_events,

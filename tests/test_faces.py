@@ -9,20 +9,26 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from test_video import expected_sources, write_gray_video
+from helpers import expected_sources, write_gray_video
 
 from vapdata.faces import (
+    CROP_PRESETS,
     DETECTORS,
     MISSING_VALUE,
+    CropPreset,
     DetectorError,
     FaceDetector,
     FaceStats,
+    LiveFaceTracker,
     crop_video_faces,
     iter_face_crops,
     make_detector,
+    mouth_region,
+    mouth_roi,
+    preset_crop_box,
     register_detector,
 )
-from vapdata.faces.crop import crop_square, square_crop_box
+from vapdata.faces.crop import S3FD_CALIBRATION, crop_square
 from vapdata.media.video import iter_timeline_frames
 
 HEIGHT, WIDTH = 120, 160
@@ -83,37 +89,62 @@ def run(detector: FaceDetector, n: int, **options):
     return list(stream), stream.stats
 
 
-def test_detects_every_kth_frame_and_interpolates_between():
+def held(index: int, every: int) -> tuple[float, ...]:
+    """The box a causal track shows on a skipped frame: the last detection's."""
+    return tuple(moving_box(index - index % every)[:4])
+
+
+def test_causal_detects_every_kth_frame_and_holds_between():
     detector = ScriptedDetector()
-    out, stats = run(detector, 40, detect_every=4)
-    assert detector.calls == [*range(0, 40, 4), 39]
+    out, stats = run(detector, 40, detect_every=4, smooth_window=1)
+    assert detector.calls == list(range(0, 40, 4))
     assert all(f.present for f in out) and stats.coverage == 1.0
     assert [f.index for f in out] == list(range(40))
-    assert stats.detected_frames == 11 and stats.interpolated_frames == 29
-    for frame in out:  # the motion is linear, so interpolation + median are exact
+    assert stats.detected_frames == 10 and stats.interpolated_frames == 30
+    for frame in out:
+        assert frame.box == pytest.approx(held(frame.index, 4), abs=1e-6)
+
+
+def test_look_ahead_interpolates_between_detections():
+    out, _ = run(ScriptedDetector(), 40, detect_every=4, smooth_window=1, lookahead=18)
+    for frame in out[:37]:  # the motion is linear, so interpolation is exact
         assert frame.box == pytest.approx(tuple(moving_box(frame.index)[:4]), abs=1e-6)
+    for frame in out[37:]:  # no later detection: held
+        assert frame.box == pytest.approx(held(frame.index, 4), abs=1e-6)
 
 
-def test_short_gap_interpolated_long_gap_masked():
+def test_causal_short_gap_held_long_gap_blank_after_max_gap():
     short, long_ = set(range(10, 16)), set(range(40, 60))
-    out, stats = run(ScriptedDetector(hidden(short | long_)), 80, detect_every=1, max_gap=10)
+    out, stats = run(ScriptedDetector(hidden(short | long_)), 80, detect_every=1, max_gap=10,
+                     smooth_window=1)
     present = [f.present for f in out]
     assert all(present[10:16]) and not any(f.detected for f in out[10:16])
-    assert out[12].box == pytest.approx(tuple(moving_box(12)[:4]), abs=1e-6)
-    assert present[40:60] == [False] * 20
+    assert all(f.box == pytest.approx(tuple(moving_box(9)[:4])) for f in out[10:16])
+    assert present[40:50] == [True] * 10 and present[50:60] == [False] * 10
     assert all(present[:40]) and all(present[60:])
-    for frame in out[40:60]:
-        assert frame.box is None and frame.crop.shape == (112, 112)
+    for frame in out[50:60]:
+        assert frame.box is None and frame.crop_box is None and frame.crop.shape == (112, 112)
         assert (frame.crop == MISSING_VALUE).all()
-    assert stats.longest_gap_frames == 20
-    assert stats.coverage == pytest.approx(60 / 80)
-    assert stats.detected_frames == 80 - 26 and stats.interpolated_frames == 6
+    assert stats.longest_gap_frames == 10
+    assert stats.detected_frames == 80 - 26 and stats.interpolated_frames == 16
 
 
-def test_gap_edges_exact_with_sparse_detection():
+def test_look_ahead_interpolates_short_gaps_and_blanks_long_ones():
+    short, long_ = set(range(10, 16)), set(range(40, 60))
+    out, stats = run(ScriptedDetector(hidden(short | long_)), 80, detect_every=1, max_gap=10,
+                     smooth_window=1, lookahead=18)
+    present = [f.present for f in out]
+    assert out[12].box == pytest.approx(tuple(moving_box(12)[:4]), abs=1e-6)
+    assert present[40:60] == [False] * 20 and all(present[:40]) and all(present[60:])
+    assert stats.longest_gap_frames == 20 and stats.coverage == pytest.approx(60 / 80)
+
+
+def test_gap_edges_with_sparse_detection():
     gone = set(range(23, 40))  # longer than max_gap; edges off the detection grid (0, 5, ...)
+    out, _ = run(ScriptedDetector(hidden(gone)), 60, detect_every=5, max_gap=10, lookahead=18)
+    assert [f.index for f in out if not f.present] == sorted(gone)  # skipped frames backfilled
     out, _ = run(ScriptedDetector(hidden(gone)), 60, detect_every=5, max_gap=10)
-    assert [f.index for f in out if not f.present] == sorted(gone)
+    assert [f.index for f in out if not f.present] == list(range(31, 40))  # held 10 after 20
 
 
 def test_primary_track_ignores_other_and_spurious_boxes():
@@ -122,13 +153,14 @@ def test_primary_track_ignores_other_and_spurious_boxes():
             return [[120, 80, 140, 100, 1]]
         return [[120, 80, 135, 95, 1], moving_box(index)]  # a smaller second "face"
 
-    out, stats = run(ScriptedDetector(script), 50, detect_every=1)
+    out, stats = run(ScriptedDetector(script), 50, detect_every=1, smooth_window=1)
     assert stats.coverage == 1.0
     for frame in out:
-        assert frame.box == pytest.approx(tuple(moving_box(frame.index)[:4]), abs=1e-6)
+        truth = moving_box(19 if 20 <= frame.index < 25 else frame.index)
+        assert frame.box == pytest.approx(tuple(truth[:4]), abs=1e-6)
 
 
-def test_median_smoothing_removes_a_one_frame_jump():
+def test_trailing_median_removes_a_one_frame_jump():
     def script(index: int):
         box = moving_box(index)
         if index == 15:
@@ -136,11 +168,12 @@ def test_median_smoothing_removes_a_one_frame_jump():
         return [box]
 
     out, _ = run(ScriptedDetector(script), 30, detect_every=1, iou_threshold=0.1)
-    assert out[15].box == pytest.approx(tuple(moving_box(15)[:4]), abs=1.01)
     assert out[15].detected
+    assert out[15].box == pytest.approx(tuple(moving_box(12)[:4]), abs=1.01)  # 7 trailing boxes
 
 
-def test_look_ahead_is_bounded():
+@pytest.mark.parametrize("lookahead", [0, 5, 18])
+def test_look_ahead_is_bounded(lookahead):
     pulled = []
 
     def source():
@@ -149,10 +182,37 @@ def test_look_ahead_is_bounded():
             yield frame
 
     gone = set(range(50, 120))
-    stream = iter_face_crops(source(), detector=ScriptedDetector(hidden(gone)), max_gap=10)
-    worst = max(len(pulled) - face.index for face in stream)
-    assert worst <= 10 + 13 // 2 + 2
+    stream = iter_face_crops(
+        source(), detector=ScriptedDetector(hidden(gone)), max_gap=10, lookahead=lookahead
+    )
+    lags = [len(pulled) - face.index for face in stream]
+    assert max(lags[:-lookahead or None]) == lookahead + 1
     assert len(pulled) == 200 and stream.stats.n_frames == 200
+
+
+def face_outputs(faces, n: int) -> list:
+    """What the shards keep of the first ``n`` face frames: mask, crop box and crop."""
+    return [(f.present, f.crop_box, f.crop.tobytes()) for f in faces[:n]]
+
+
+@pytest.mark.parametrize("lookahead", [0, 7])
+def test_truncating_the_video_leaves_earlier_frames_unchanged(lookahead):
+    gone = set(range(20, 26)) | set(range(40, 62))
+    options = {"detect_every": 3, "lookahead": lookahead}
+    full, _ = run(ScriptedDetector(hidden(gone)), 90, **options)
+    for end in (22, 45, 55, 70):
+        cut, _ = run(ScriptedDetector(hidden(gone)), end, **options)
+        kept = end - lookahead
+        assert face_outputs(cut, kept) == face_outputs(full, kept), end
+
+
+def test_causal_frames_differ_from_look_ahead_only_near_gaps():
+    gone = set(range(40, 62))
+    causal, _ = run(ScriptedDetector(hidden(gone)), 90, detect_every=1, smooth_window=1)
+    ahead, _ = run(ScriptedDetector(hidden(gone)), 90, detect_every=1, smooth_window=1,
+                   lookahead=18)
+    differ = [i for i in range(90) if causal[i].present != ahead[i].present]
+    assert differ == list(range(40, 50))  # the causal track holds the face 10 frames
 
 
 def test_detector_maps_boxes_back_to_the_full_frame():
@@ -170,11 +230,46 @@ def test_detector_maps_boxes_back_to_the_full_frame():
 def test_crop_is_the_box_region_resized():
     frame = np.tile(np.arange(WIDTH, dtype=np.uint8), (HEIGHT, 1))
     box = np.array([30.0, 20.0, 86.0, 76.0])  # 56 px square
-    crop_box = square_crop_box(box, margin=0.5)  # 112 px square around the same centre
+    double = CropPreset("double", 2.0, 0.0, False, 0.5, 0.5, 0.2)
+    crop_box = preset_crop_box(box, double)  # 112 px square around the same centre
     assert crop_box == pytest.approx((2.0, -8.0, 114.0, 104.0))
     crop = crop_square(frame, crop_box, 112)
     assert (crop[8:, :] == frame[0:104, 2:114]).all()
     assert (crop[:8] == MISSING_VALUE).all()  # above the frame: grey, not zero
+
+
+def test_preset_crop_boxes_of_known_boxes():
+    square, tall = np.array([100.0, 100.0, 200.0, 200.0]), np.array([120.0, 100.0, 180.0, 200.0])
+    # TalkNet: [y - 0.3 bs, y + 1.1 bs] x [x - 0.7 bs, x + 0.7 bs] of an S3FD box, bs = 50
+    assert preset_crop_box(square, "talknet", "s3fd") == pytest.approx((115, 135, 185, 205))
+    assert preset_crop_box(tall, "talknet", "s3fd") == pytest.approx((115, 135, 185, 205))
+    assert preset_crop_box(square, "box", "haar") == pytest.approx((100, 100, 200, 200))
+    assert preset_crop_box(tall, "box") == pytest.approx((100, 100, 200, 200))
+    assert preset_crop_box(square, "head", "haar") == pytest.approx((75, 75, 225, 225))
+    haar = S3FD_CALIBRATION["haar"]  # a Haar box is first mapped to the S3FD-like box
+    side, cx, cy = 100 * haar.scale, 150 + 100 * haar.dx, 150 + 100 * haar.dy
+    expected = (cx - 0.35 * side, cy - 0.15 * side, cx + 0.35 * side, cy + 0.55 * side)
+    assert preset_crop_box(square, "talknet", "haar") == pytest.approx(expected)
+    assert preset_crop_box(square, "talknet", "custom") == preset_crop_box(square, "talknet", "s3fd")
+    with pytest.raises(ValueError, match="talknet, box, head"):
+        preset_crop_box(square, "tight")
+
+
+def test_mouth_region_cuts_the_presets_mouth_square():
+    rng = np.random.default_rng(1)
+    crops = rng.integers(0, 256, (2, 3, 112, 112), dtype=np.uint8)
+    for preset in CROP_PRESETS:
+        row, col, side = mouth_roi(preset)
+        assert 0 < side <= 1 and side / 2 <= row <= 1 - side / 2 and side / 2 <= col <= 1 - side / 2
+        mouths = mouth_region(crops, preset)
+        assert mouths.shape == (2, 3, 88, 88) and mouths.dtype == np.uint8
+        pixels = round(side * 112 * 88 / 96)
+        top, left = round(row * 112 - pixels / 2), round(col * 112 - pixels / 2)
+        patch = crops[1, 2, top : top + pixels, left : left + pixels]
+        method = cv2.INTER_AREA if pixels > 88 else cv2.INTER_LINEAR
+        assert (mouths[1, 2] == cv2.resize(patch, (88, 88), interpolation=method)).all()
+    talknet, head = mouth_roi("talknet"), mouth_roi("head")
+    assert talknet[2] > 2 * head[2]  # the TalkNet framing keeps the most mouth pixels
 
 
 def test_a_large_crop_matches_an_area_resize_of_the_same_square():
@@ -242,40 +337,78 @@ def grid_clips(grid_dir: Path) -> list[Path]:
     return clips
 
 
-def full_frame_face(cascade: cv2.CascadeClassifier, frame: np.ndarray) -> np.ndarray | None:
-    """Largest Haar face on the full-resolution frame, as (cx, cy, side)."""
-    faces = cascade.detectMultiScale(frame, 1.05, 5, minSize=(40, 40))
-    if len(faces) == 0:
-        return None
-    x, y, w, h = max(faces, key=lambda f: f[2] * f[3])
-    return np.array([x + w / 2, y + h / 2, max(w, h)])
+REFERENCE = Path(__file__).parent / "data" / "grid_face_oval.json"  # tools/calibrate_crops.py
 
 
-def test_grid_face_found_and_crop_centred(grid_dir):
-    cascade = cv2.CascadeClassifier(cv2.data.haarcascades + "haarcascade_frontalface_default.xml")
+def test_grid_talknet_crops_match_the_stored_calibration(grid_dir):
+    """Haar crops frame the face as TalkNet's formula on the S3FD-like (face-oval) box."""
+    reference = json.loads(REFERENCE.read_text())["boxes"]
+    errors = {}  # per clip: centre x, centre y and side errors, in target sides
     for clip in grid_clips(grid_dir):
-        frames = {i: f for i, f in iter_timeline_frames(clip) if i % 15 == 7}
-        stream = crop_video_faces(clip)
+        stream = crop_video_faces(clip)  # defaults: haar, talknet, causal
         faces = list(stream)
         assert stream.stats.coverage >= 0.95, clip.name
         assert stream.stats.n_frames == stream.timeline.stats.emitted
-        checked = 0
-        for face in faces:
-            if face.index not in frames:
-                continue
-            reference = full_frame_face(cascade, frames[face.index])
-            assert reference is not None and face.present
-            x0, y0, x1, y1 = face.crop_box
-            bx0, by0, bx1, by1 = face.box
-            centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
-            assert centre == pytest.approx([(bx0 + bx1) / 2, (by0 + by1) / 2], abs=0.5)
-            assert np.abs(centre - reference[:2]).max() <= 6, (clip.name, face.index)
-            assert 0.5 <= reference[2] / (x1 - x0) <= 0.85  # the face fills most of the crop
-            in_crop = full_frame_face(cascade, face.crop)  # the crop shows a centred face
-            assert in_crop is not None
-            assert np.abs(in_crop[:2] - 56).max() <= 8 and in_crop[2] >= 56
-            checked += 1
-        assert checked == len(frames)
+        rows = []
+        for index, oval in reference[clip.name].items():
+            face = faces[int(index)]
+            assert face.present and face.crop.std() > 10
+            target = np.array(preset_crop_box(np.array(oval), "talknet", "s3fd"))
+            got, side = np.array(face.crop_box), target[2] - target[0]
+            centre_error = ((got[:2] + got[2:]) - (target[:2] + target[2:])) / 2 / side
+            rows.append([*centre_error, (got[2] - got[0]) / side - 1])
+        errors[clip.name] = np.array(rows)
+    everything = np.concatenate(list(errors.values()))
+    assert np.abs(np.median(everything, axis=0)).max() <= 0.015  # the stored calibration
+    for name, rows in errors.items():  # talkers differ a little from the median talker
+        assert np.abs(np.median(rows, axis=0)).max() <= 0.06, (name, np.median(rows, axis=0))
+        assert np.abs(rows).max() <= 0.12, name
+
+
+def test_grid_truncated_video_keeps_earlier_boxes_and_masks(grid_dir):
+    clip = grid_clips(grid_dir)[2]
+    full = list(crop_video_faces(clip))
+    for end in (20, 51):
+        cut = list(crop_video_faces(clip, n_frames=end))
+        assert face_outputs(cut, end) == face_outputs(full, end)
+
+
+def test_live_tracker_gives_the_builds_crops(grid_dir):
+    clip = grid_clips(grid_dir)[0]
+    frames = [f.copy() for _, f in iter_timeline_frames(clip)]
+    for index in range(30, 50):
+        frames[index][:] = MISSING_VALUE  # the person leaves
+    built = list(iter_face_crops(frames))
+    live = LiveFaceTracker("haar", "talknet")
+    for face, frame in zip(built, frames, strict=True):
+        crop, present, box = live.update(frame)
+        assert present == face.present and (crop == face.crop).all()
+        if present:
+            assert box == pytest.approx(face.crop_box, abs=1e-3)
+        else:
+            assert np.isnan(box).all() and box.shape == (4,)
+    assert not all(f.present for f in built) and live.stats == built_stats(frames)
+    bgr = cv2.cvtColor(frames[0], cv2.COLOR_GRAY2BGR)
+    live.reset()
+    crop, present, box = live.update(bgr)  # camera frames are BGR
+    assert crop.shape == (112, 112) and present and np.isfinite(box).all()
+    with pytest.raises(ValueError, match="look ahead"):
+        LiveFaceTracker(lookahead=3)
+
+
+def test_live_tracker_from_a_build_config():
+    config = {"config": {"detector": "haar", "detector_options": {"min_neighbors": 4},
+                         "crop": "box", "face_lookahead": 18}}
+    live = LiveFaceTracker.from_build_config(config)
+    assert live.config["crop"] == "box" and live.config["lookahead"] == 0
+    assert live.config["detector"]["min_neighbors"] == 4
+    assert LiveFaceTracker.from_build_config({"detector": "haar"}).config["crop"] == "head"
+
+
+def built_stats(frames: list[np.ndarray]) -> FaceStats:
+    stream = iter_face_crops(frames)
+    list(stream)
+    return stream.stats
 
 
 def test_grid_face_hidden_is_masked(grid_dir):
@@ -284,10 +417,12 @@ def test_grid_face_hidden_is_masked(grid_dir):
     hide = range(30, 50)  # 20 frames, longer than max_gap
     for index in hide:
         frames[index][:] = MISSING_VALUE  # the person leaves: an empty grey frame
-    out = list(iter_face_crops(frames))
+    out = list(iter_face_crops(frames, lookahead=18))
     assert [f.index for f in out if not f.present] == list(hide)
     assert all((f.crop == MISSING_VALUE).all() for f in out if not f.present)
     assert all(f.crop.std() > 10 for f in out if f.present)
+    causal = [f.index for f in iter_face_crops(frames) if not f.present]
+    assert causal == list(range(causal[0], 50)) and 30 < causal[0] <= 41  # held <= max_gap
 
 
 def test_grid_face_hidden_in_a_30fps_video(grid_dir, tmp_path):
@@ -297,8 +432,55 @@ def test_grid_face_hidden_in_a_30fps_video(grid_dir, tmp_path):
     for index in hidden_sources:
         frames[index][:] = MISSING_VALUE
     times = [round(k * 1000 / 30) for k in range(60)]
-    stream = crop_video_faces(write_gray_video(tmp_path / "v30.mkv", frames, times))
+    stream = crop_video_faces(write_gray_video(tmp_path / "v30.mkv", frames, times), lookahead=18)
     faces = list(stream)
     shown = expected_sources(times, 50)  # which source frame each 25 fps frame shows
     assert len(faces) == 50 and stream.timeline.stats.dropped == 10
     assert [f.present for f in faces] == [k not in hidden_sources for k in shown]
+
+
+# --- mediapipe (only where it is installed: /work/venv-mp, not CI's main venv) --------
+
+
+def calibration_tool():
+    """tools/calibrate_crops.py as a module (it holds the face-mesh measurement)."""
+    path = Path(__file__).resolve().parents[1] / "tools" / "calibrate_crops.py"
+    spec = importlib.util.spec_from_file_location("calibrate_crops", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# medians measured by tools/calibrate_crops.py (docs/build.md "Crop geometry"):
+# iod, eye row, mouth row, chin row (fractions of the crop side)
+MEASURED = {
+    ("talknet", "haar"): (0.528, -0.059, 0.562, 0.922),
+    ("talknet", "mediapipe"): (0.526, -0.055, 0.569, 0.929),
+    ("box", "haar"): (0.331, 0.394, 0.783, 1.008),
+    ("head", "haar"): (0.220, 0.429, 0.689, 0.839),
+}
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="needs mediapipe")
+def test_preset_geometry_remeasured_with_the_face_mesh(grid_dir):
+    tool = calibration_tool()
+    mesh = tool.face_mesh()
+    clips = grid_clips(grid_dir)
+    landmarks = {c.name: tool.clip_landmarks(c, mesh) for c in clips}
+    for (preset, detector), expected in MEASURED.items():
+        rows = [r for c in clips for r in tool.preset_geometry(c, landmarks[c.name], detector, {},
+                                                                preset)]
+        assert len(rows) >= 0.95 * sum(map(len, landmarks.values())), (preset, detector)
+        median = np.median(np.array(rows), axis=0)[:4]
+        assert median == pytest.approx(expected, abs=0.02), (preset, detector)
+    target = (0.524, -0.060, 0.567, 0.929)  # TalkNet's formula on the S3FD-like box
+    assert MEASURED["talknet", "haar"] == pytest.approx(target, abs=0.02)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="needs mediapipe")
+def test_mediapipe_detector_tracks_grid_faces(grid_dir):
+    for clip in grid_clips(grid_dir):
+        stream = crop_video_faces(clip, detector="mediapipe")
+        faces = list(stream)
+        assert stream.stats.coverage >= 0.95 and stream.config["detector"]["name"] == "mediapipe"
+        assert all(f.crop.std() > 10 for f in faces if f.present)

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torchmetrics.classification import MulticlassF1Score
 
-from vapmodel.events import EventSamples
+from vapdata.events import EventSamples
 from vapmodel.metrics import (
     THRESHOLD_GRID,
     binary_metrics,

@@ -4,40 +4,15 @@ from __future__ import annotations
 
 import pytest
 import torch
-import torch.nn.functional as F
-from torch import Tensor, nn
+from helpers import FrameConvBackbone
+from torch import Tensor
 
-from vapmodel.backbones.base import SAMPLES_PER_FRAME, Backbone
-from vapmodel.config import LossConfig, ModelConfig
-from vapmodel.model import MMVAP, attention_bias, compute_losses, configure_finetuning
+from vapmodel.backbones.base import SAMPLES_PER_FRAME
+from vapmodel.config import LossConfig, ModelConfig, load_config
+from vapmodel.model import MMVAP, attention_bias, build_model, compute_losses, configure_finetuning
 from vapmodel.objective import va_to_labels, vap_loss
 
 T = 20  # frames at 25 Hz
-
-
-class FrameConvBackbone(Backbone):
-    """Test-only backbone: causal convs on per-frame audio energy and on downsampled faces."""
-
-    dim = 16
-    causal = True
-
-    def __init__(self, causal: bool = True) -> None:
-        super().__init__()
-        self.causal = causal
-        self.audio_conv = nn.Conv1d(4, 8, kernel_size=3)
-        self.face_conv = nn.Conv1d(16, 8, kernel_size=3)
-
-    def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
-        frames = audio.unflatten(-1, (-1, SAMPLES_PER_FRAME))  # (B, T, 640)
-        audio_feat = frames.unflatten(-1, (4, -1)).pow(2).mean(-1)  # (B, T, 4)
-        small = F.adaptive_avg_pool2d(faces.float() / 255.0, 4).flatten(2)  # (B, T, 16)
-        return {"audio": audio_feat, "video": small}
-
-    def encode(self, audio: Tensor, video: Tensor) -> Tensor:
-        pad = (2, 0) if self.causal else (1, 1)
-        a = self.audio_conv(F.pad(audio.transpose(1, 2), pad))
-        v = self.face_conv(F.pad(video.transpose(1, 2), pad))
-        return torch.cat([a, v], dim=1).transpose(1, 2)
 
 
 def make_model(**overrides) -> MMVAP:
@@ -151,8 +126,30 @@ def test_loss_is_va_plus_vap_plus_mu_sem_and_masks_unlabelled_frames() -> None:
     torch.testing.assert_close(no_sem["loss"], no_sem["va"] + no_sem["vap"])
 
 
+@pytest.mark.parametrize(("name", "finetune"), [("cpc_resnet", "frozen"), ("whisper_flamingo", "frozen"),
+                                               ("cpc_resnet", "lora"), ("whisper_flamingo", "lora")])
+def test_new_backbone_layers_train_in_frozen_and_lora_modes(name: str, finetune: str) -> None:
+    """Only pretrained weights freeze: the layers a backbone adds train and get gradients."""
+    config = load_config("tiny", [f"backbone.name={name}", f"model.finetune={finetune}"])
+    torch.manual_seed(0)
+    model = build_model(config).train()
+    new = tuple(f"backbone.{m}." for m in model.backbone.new_modules)
+    assert new
+    for param_name, param in model.backbone.named_parameters(prefix="backbone"):
+        adapter = "lora_" in param_name
+        assert param.requires_grad == (param_name.startswith(new) or adapter), param_name
+    audio, faces = random_inputs(batch=1, frames=10)
+    va = torch.randint(0, 2, (1, 10 + model.codec.horizon_frames, 2)).float()
+    compute_losses(model.predict(audio, faces), va, model.codec, LossConfig())["loss"].backward()
+    grads = {n: p.grad for n, p in model.named_parameters() if n.startswith(new)}
+    # every added layer is in the graph; the gradient may start at 0 behind Flamingo's zero-initialised gates
+    assert all(g is not None for g in grads.values())
+    assert sum(float(g.abs().sum()) for g in grads.values()) > 0
+
+
 def test_heads_stay_trainable_and_get_gradients_in_frozen_mode() -> None:
     model = make_model(finetune="frozen").train()
+    assert not model.backbone.new_modules  # the test backbone adds nothing: all of it is "pretrained"
     assert not any(p.requires_grad for p in model.backbone.parameters())
     va = torch.randint(0, 2, (2, T + model.codec.horizon_frames, 2)).float()
     compute_losses(model.predict(*random_inputs()), va, model.codec, LossConfig())["loss"].backward()
@@ -168,9 +165,6 @@ def test_full_finetuning_trains_the_backbone() -> None:
 
 @pytest.mark.parametrize("name", ["talknet", "whisper_flamingo", "cpc_resnet"])
 def test_real_tiny_backbones_build_run_and_stay_causal(name: str) -> None:
-    from vapmodel.config import load_config
-    from vapmodel.model import build_model
-
     config = load_config("tiny", [f"backbone.name={name}", "model.finetune=frozen"])
     torch.manual_seed(0)
     model = build_model(config).eval()
@@ -186,9 +180,6 @@ def test_real_tiny_backbones_build_run_and_stay_causal(name: str) -> None:
 
 
 def test_lora_trains_adapters_and_every_added_layer() -> None:
-    from vapmodel.config import load_config
-    from vapmodel.model import build_model
-
     config = load_config("tiny", ["model.finetune=lora"])
     torch.manual_seed(0)
     model = build_model(config).train()
@@ -202,3 +193,20 @@ def test_lora_trains_adapters_and_every_added_layer() -> None:
     compute_losses(model.predict(audio, faces), va, model.codec, LossConfig())["loss"].backward()
     missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
     assert not missing
+
+
+@pytest.mark.parametrize("name", ["talknet", "whisper_flamingo", "cpc_resnet"])
+def test_bounded_context_makes_frames_independent_of_where_the_window_starts(name: str) -> None:
+    """With a 0.2 s context limit every tiny model looks back < 60 frames: a frame that far
+    into a window gets the output it gets in the whole session (and a stream)."""
+
+    config = load_config("tiny", [f"backbone.name={name}", "model.finetune=frozen", "model.context_limit_s=0.2"])
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    audio, faces = random_inputs(batch=1, frames=120)
+    start = 30
+    with torch.no_grad():
+        whole = model.predict(audio, faces).vap_logits[0]
+        window = model.predict(audio[..., start * SAMPLES_PER_FRAME :], faces[:, :, start:]).vap_logits[0]
+    torch.testing.assert_close(window[60:], whole[start + 60 :], atol=1e-5, rtol=0)
+    assert (window[:5] - whole[start : start + 5]).abs().max() > 1e-4  # near its start a window differs

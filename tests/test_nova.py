@@ -18,7 +18,9 @@ from vapdata.annotations.nova import (
     annotation_filename,
     data_path,
     parse_annotation_filename,
+    parse_number,
     read_annotation,
+    read_annotation_header,
     write_annotation,
 )
 
@@ -206,6 +208,41 @@ def test_missing_data_file_and_bad_xml_are_clear_errors(tmp_path):
     path.write_text("<annotation><info")
     with pytest.raises(NovaFormatError, match="XML"):
         read_annotation(path)
+
+
+def test_header_only_read_checks_the_data_file_exists(tmp_path):
+    path = tmp_path / "voiceactivity.expert.synth.annotation"
+    write_annotation(path, voiceactivity())
+    data_path(path).write_bytes(b"\xff" * 7)  # the rows are not read
+    header = read_annotation_header(path)
+    assert header.items == voiceactivity().items and header.rows == []
+    data_path(path).unlink()
+    with pytest.raises(NovaFormatError, match="missing"):
+        read_annotation_header(path)
+
+
+@pytest.mark.parametrize(
+    "attributes, message",
+    [
+        ('sr="fast"', "sr 'fast' is not a number"),
+        ('sr="inf"', "positive, finite sr"),
+        ('sr="25"><item name="x" id="1.5"/', "item id '1.5' is not a 32-bit integer"),
+    ],
+)
+def test_bad_header_numbers_name_the_attribute(tmp_path, attributes, message):
+    path = tmp_path / "engagement.expert.r.annotation"
+    path.write_text(
+        f'<annotation><scheme name="e" type="CONTINUOUS" {attributes}></scheme></annotation>'
+    )
+    data_path(path).write_text("0.5;1\n")
+    with pytest.raises(NovaFormatError, match=message):
+        read_annotation(path)
+
+
+def test_nan_spellings_are_whole_words():
+    assert math.isnan(parse_number("1.#QNAN")) and parse_number("-1.#INF") == -math.inf
+    with pytest.raises(ValueError):
+        parse_number("banana")
 
 
 def test_size_mismatch_is_a_warning(tmp_path):

@@ -11,12 +11,12 @@ import torch
 import torch.nn.functional as F
 from helpers import fixture_va
 
+from vapdata.dialog import bin_frames
+from vapdata.va import segments_to_va
 from vapmodel.objective import (
     VAPCodec,
-    bin_frames,
     next_speaker_probs,
     p_now_p_future,
-    segments_to_va,
     semantic_loss,
     va_loss,
     va_to_labels,
@@ -60,7 +60,7 @@ def test_fixture_va_and_labels_match_reference(noxi_va_dir: Path) -> None:
         va = fixture_va(folder, frame_hz=50)
         assert va.dtype == np.uint8
         np.testing.assert_array_equal(va, ref["va"], err_msg=folder.name)
-        labels = va_to_labels(ref["va"])
+        labels = va_to_labels(ref["va"], 50)
         assert labels.dtype == np.int64 and labels.shape == (len(ref["va"]) - 100,)
         np.testing.assert_array_equal(labels, ref["labels"], err_msg=folder.name)
 
@@ -91,14 +91,14 @@ def test_fixture_p_now_p_future(noxi_va_dir: Path) -> None:
     ],
 )
 def test_known_class_indices(spans: list[tuple[int, int, int]], expected: int) -> None:
-    assert va_to_labels(va_with(101, spans))[0] == expected
+    assert va_to_labels(va_with(101, spans), 50)[0] == expected
 
 
 def test_current_frame_is_excluded_and_threshold_is_inclusive() -> None:
-    assert va_to_labels(va_with(101, [(0, 1, 0)]))[0] == 0  # only the current frame
-    assert va_to_labels(va_with(101, [(1, 6, 0)]))[0] == 1  # 5/10 = 0.5 counts
-    assert va_to_labels(va_with(101, [(1, 5, 0)]))[0] == 0  # 4/10 does not
-    assert va_to_labels(va_with(101, [(1, 5, 0)]), threshold=0.4)[0] == 1
+    assert va_to_labels(va_with(101, [(0, 1, 0)]), 50)[0] == 0  # only the current frame
+    assert va_to_labels(va_with(101, [(1, 6, 0)]), 50)[0] == 1  # 5/10 = 0.5 counts
+    assert va_to_labels(va_with(101, [(1, 5, 0)]), 50)[0] == 0  # 4/10 does not
+    assert va_to_labels(va_with(101, [(1, 5, 0)]), 50, threshold=0.4)[0] == 1
 
 
 @pytest.mark.parametrize("frame_hz", [50, 25])
@@ -127,16 +127,16 @@ def test_frames_at_25_and_50_hz() -> None:
 def test_batch_and_torch_in_same_kind_out() -> None:
     rng = np.random.default_rng(0)
     va = rng.integers(0, 2, size=(3, 130, 2)).astype(np.uint8)
-    labels = va_to_labels(torch.from_numpy(va))
+    labels = va_to_labels(torch.from_numpy(va), 50)
     assert isinstance(labels, torch.Tensor) and labels.dtype == torch.int64
     assert labels.shape == (3, 30)
-    np.testing.assert_array_equal(labels[1].numpy(), va_to_labels(va[1]))
+    np.testing.assert_array_equal(labels[1].numpy(), va_to_labels(va[1], 50))
     with pytest.raises(ValueError, match="horizon"):
-        va_to_labels(va[0, :100])
+        va_to_labels(va[0, :100], 50)
 
 
 def test_decode_inverts_encode() -> None:
-    codec = VAPCodec()
+    codec = VAPCodec(50)
     bins = codec.decode(np.arange(256))
     assert bins.shape == (256, 2, 4)
     assert codec.decode(16).tolist() == [[0, 0, 0, 0], [1, 0, 0, 0]]
@@ -149,7 +149,7 @@ def test_decode_inverts_encode() -> None:
 
 
 def test_state_groups() -> None:
-    codec = VAPCodec()
+    codec = VAPCodec(50)
     groups = codec.state_groups
     assert groups.shape == (4, 256)
     assert groups.sum(dim=1).tolist() == [64, 64, 64, 64]

@@ -9,16 +9,16 @@ import tarfile
 import numpy as np
 import pytest
 import webdataset as wds
+from helpers import boxes_for_mask
 
+from vapdata.constants import CROP_SIZE
 from vapdata.index import IndexEntry, ShardInfo, write_index
 from vapdata.shards import (
-    CROP_SIZE,
     FORMAT_VERSION,
     Chunk,
     ChunkLayout,
     SessionShardWriter,
     ShardFormatError,
-    chunk_starts,
     decode_faces,
     decode_sample,
     encode_faces,
@@ -35,12 +35,14 @@ from vapdata.shards import (
 def test_every_window_lies_inside_exactly_one_chunk(n_frames):
     layout = ChunkLayout()  # 60 s chunks, 12 s windows, 0.5 s stride, 25 fps
     chunks = layout.chunks(n_frames)
+    owner = {c.start_frame + offset: c.index for c in chunks for offset in layout.windows_in_chunk(c)}
+    assert len(owner) == layout.n_windows(n_frames)
     step = max(1, layout.n_windows(n_frames) // 500)
     for window in range(0, layout.n_windows(n_frames), step):
         start = layout.window_start_frame(window)
         end = start + layout.window_frames
         inside = [c.index for c in chunks if c.start_frame <= start and end <= c.end_frame]
-        assert inside == [layout.chunk_of_window(window)]
+        assert inside == [owner[start]]
     assert chunks[0].start_frame == 0 and chunks[-1].end_frame == n_frames
     assert all(a.end_frame > b.start_frame for a, b in zip(chunks, chunks[1:]))  # no holes
 
@@ -57,15 +59,21 @@ def test_windows_in_chunk_lists_each_window_once_with_its_offset():
     n_frames = 2000
     listed = []
     for chunk in layout.chunks(n_frames):
-        for window, offset in layout.windows_in_chunk(chunk, n_frames):
-            assert chunk.start_frame + offset == layout.window_start_frame(window)
+        for offset in layout.windows_in_chunk(chunk):
             assert offset + layout.window_frames <= chunk.n_frames
-            listed.append(window)
-    assert listed == list(range(layout.n_windows(n_frames)))
+            listed.append(chunk.start_frame + offset)
+    assert listed == [layout.window_start_frame(j) for j in range(layout.n_windows(n_frames))]
+
+
+def test_windows_in_chunk_with_shorter_windows_and_a_coarser_stride():
+    layout = ChunkLayout()  # the loader may cut 4 s windows every second from 12 s-window chunks
+    n_frames = 25 * 130
+    starts = [c.start_frame + o for c in layout.chunks(n_frames) for o in layout.windows_in_chunk(c, 100, 1.0)]
+    assert starts == list(range(0, n_frames - 100 + 1, 25))
 
 
 def test_chunk_starts_default_hop_and_frame_boundaries():
-    starts = chunk_starts(200.0)
+    starts = [c.start_s for c in ChunkLayout().chunks(200 * 25)]
     assert starts[:3] == [0.0, 48.48, 97.0]  # 97 windows of 0.5 s per chunk, floored to frames
     assert all(abs(s * 25 - round(s * 25)) < 1e-9 for s in starts)
 
@@ -104,6 +112,7 @@ def make_chunk(n: int = 50, key: str = "noxi-001__c00000") -> Chunk:
         va_segments={"a": [[0.1, 1.0]], "b": []},
         meta={"format_version": FORMAT_VERSION, "n_frames": n, "start_frame": 0,
               "sample_rate": 16000, "frame_hz": 25, "session": "noxi/001"},
+        boxes=boxes_for_mask(mask),
     )
 
 
@@ -133,11 +142,43 @@ def test_inconsistent_or_unknown_samples_are_refused():
     with pytest.raises(ShardFormatError):
         encode_sample(chunk)
     sample = encode_sample(make_chunk())
-    sample["meta.json"] = sample["meta.json"].replace(b'"format_version":1', b'"format_version":9')
+    version = f'"format_version":{FORMAT_VERSION}'.encode()
+    sample["meta.json"] = sample["meta.json"].replace(version, b'"format_version":9')
     with pytest.raises(ShardFormatError, match="format_version"):
         decode_sample(sample)
     with pytest.raises(ValueError):
         sample_key("noxi.001", 0)
+
+
+def test_boxes_round_trip_and_must_match_the_mask():
+    chunk = make_chunk()
+    decoded = decode_sample(encode_sample(chunk))
+    assert decoded.boxes.dtype == np.float32 and decoded.boxes.shape == (50, 2, 4)
+    np.testing.assert_array_equal(decoded.boxes, chunk.boxes)  # NaN where no face
+    assert np.isnan(decoded.boxes[10:20, 1]).all() and np.isfinite(decoded.boxes[:, 0]).all()
+    chunk.boxes[0, 0] = np.nan  # a face without a box
+    with pytest.raises(ShardFormatError, match="NaN exactly where mask"):
+        encode_sample(chunk)
+    chunk.boxes = None
+    with pytest.raises(ShardFormatError, match="needs boxes"):
+        encode_sample(chunk)
+    sample = encode_sample(make_chunk())
+    del sample["boxes.npy"]
+    with pytest.raises(ShardFormatError, match="boxes.npy"):
+        decode_sample(sample)
+
+
+def test_format_1_samples_are_still_read():
+    chunk = make_chunk()
+    sample = encode_sample(chunk)
+    del sample["boxes.npy"]  # what a format-1 build wrote
+    version = f'"format_version":{FORMAT_VERSION}'.encode()
+    sample["meta.json"] = sample["meta.json"].replace(version, b'"format_version":1')
+    old = decode_sample(sample)
+    assert old.boxes is None and old.meta["format_version"] == 1
+    np.testing.assert_array_equal(old.mask, chunk.mask)
+    np.testing.assert_array_equal(old.va, chunk.va)
+    assert old.faces.shape == chunk.faces.shape
 
 
 # --- tars ---------------------------------------------------------------------------

@@ -14,12 +14,12 @@ import soundfile as sf
 from vapdata.annotations.nova import read_annotation
 from vapdata.cli import main
 from vapdata.corpora import discover
+from vapdata.events import extract_events, floor_transfer_offsets
 from vapdata.faces.detectors import HaarDetector
 from vapdata.media.video import iter_timeline_frames, probe_video
 from vapdata.synth import MANIFEST_FILE, generate_conversation, synthesize_corpus
 from vapdata.synth.face import FaceRenderer, draw_look, face_tracks, write_video
 from vapdata.va import session_va
-from vapmodel.events import extract_events, floor_transfer_offsets
 
 FRAME_HZ = 50
 SESSION_MINUTES = 1 / 3  # 20 s sessions keep the media tests fast
@@ -241,3 +241,4 @@ def test_synth_command(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
     assert main(["synth", "--out", str(tmp_path / "x"), "--sessions", "85"]) == 2
     assert "1 to 84 sessions" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()  # validated before anything is created

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from vapmodel.backbones.checkpoints import CheckpointError
+from vapmodel.backbones.streaming import StreamState, set_context_frames
 from vapmodel.backbones.talknet import TalkNet, TalkNetConfig, mfcc
 
 OFFICIAL_PARAMETERS = 15_743_451
@@ -359,3 +360,38 @@ def test_causal_mfcc_of_frame_t_reads_no_audio_after_frame_t():
     assert not torch.equal(mfcc(later, causal=False)[:, :12], plain[:, :12])  # the 15 ms look-ahead
     delayed = torch.cat([torch.zeros(1, 240), audio], dim=1)  # 15 ms later
     assert torch.equal(causal, mfcc(delayed, n_video_frames=5))
+
+
+# ---------------------------------------------------------------- bounded context, streaming
+
+
+def test_bounded_context_forgets_inputs_older_than_the_receptive_field():
+    torch.manual_seed(0)
+    network = TalkNet.tiny(causal=True).eval()
+    features, faces = random_inputs(frames=70)
+    old_changed = features.clone(), faces.clone()
+    old_changed[0][:, : 4 * 10] += 3.0  # frames 0..9
+    old_changed[1][:, :10] = 255 - old_changed[1][:, :10]
+    with torch.no_grad():
+        unbounded = network(features, faces), network(*old_changed)
+        set_context_frames(network, 3)  # tiny TalkNet then looks back < 40 frames
+        bounded = network(features, faces), network(*old_changed)
+    torch.testing.assert_close(bounded[1][:, 50:], bounded[0][:, 50:], atol=1e-6, rtol=0)
+    assert (bounded[1][:, 10:15] - bounded[0][:, 10:15]).abs().max() > 1e-3
+    assert (unbounded[1][:, 50:] - unbounded[0][:, 50:]).abs().max() > 1e-6  # cumulative statistics remember
+
+
+def test_streamed_frames_equal_the_whole_sequence():
+    torch.manual_seed(0)
+    network = TalkNet.tiny(causal=True).eval()
+    set_context_frames(network, 6)
+    gen = torch.Generator().manual_seed(2)
+    audio = torch.rand(2, 640 * 30, generator=gen) * 2 - 1
+    faces = torch.rand(2, 30, 112, 112, generator=gen) * 255
+    state, outputs = StreamState(), []
+    with torch.no_grad():
+        whole = network(audio, faces)
+        with state.active():
+            for t in range(30):
+                outputs.append(network(audio[:, 640 * t : 640 * (t + 1)], faces[:, t : t + 1]))
+    torch.testing.assert_close(torch.cat(outputs, 1), whole, atol=1e-5, rtol=0)

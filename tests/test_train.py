@@ -7,34 +7,24 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+from helpers import OVERRIDES, FrameConvBackbone, write_split_shards
 from safetensors.torch import load_file
-from test_data import write_test_shards
-from test_model import FrameConvBackbone
 
-from vapdata.splits import SplitSession, make_splits, write_splits
 from vapmodel.config import load_config
 from vapmodel.data import WindowStream
 from vapmodel.model import build_model, compute_losses
-from vapmodel.train import RunData, linear_schedule, load_run, select_sessions, shard_urls, train
+from vapmodel.runs import load_run, select_sessions, shard_urls
+from vapmodel.train import RunData, linear_schedule, train
 
 SESSIONS = {
     "synth/s0": (25 * 12, "en"), "synth/s1": (25 * 10, "fr"), "synth/s2": (25 * 10, "en"),
     "synth/s3": (25 * 9, "fr"),
 }
-OVERRIDES = [
-    "data.context_s=2.0", "data.batch_size=2", "data.num_workers=0", "data.shuffle_buffer=8",
-    "model.dim=16", "model.heads=2", "model.context_limit_s=0.4", "train.epochs=2",
-    "train.max_steps_per_epoch=3", "train.log_every_n_steps=1", "eval.step_s=0.4",
-]
 
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("shards")
-    entries = write_test_shards(root, SESSIONS)
-    sessions = [SplitSession(e.id, e.language, e.duration_s / 3600) for e in entries]
-    write_splits(root / "splits.json", make_splits(sessions, n_folds=2, seed=0))
-    return root
+    return write_split_shards(tmp_path_factory.mktemp("shards"), SESSIONS, n_folds=2)
 
 
 def config_for(*extra: str):

@@ -9,10 +9,13 @@ from trees import (
     layout_b_session,
     layout_c_session,
     segments_for,
+    voiceactivity,
     write_wav,
 )
 
+from vapdata.annotations.nova import write_annotation
 from vapdata.annotations.vadtxt import read_vad_txt
+from vapdata.annotations.validate import AnnotationFormatError
 from vapdata.corpora import discover
 from vapdata.va import (
     FrameActivity,
@@ -22,10 +25,11 @@ from vapdata.va import (
     available_sources,
     clean_segments,
     crosstalk_guard,
+    detect_speech,
     flags_to_segments,
+    segments_to_va,
     session_va,
 )
-from vapmodel.objective import segments_to_va
 
 RAW = SegmentHygiene(min_gap_s=0.0, min_speech_s=0.0)
 
@@ -146,12 +150,44 @@ def test_crosstalk_guard_keeps_real_overlap():
     assert dropped == (1, 1)
 
 
-def test_hygiene_merges_drops_and_clips():
-    segments = [(0.5, 1.0), (1.02, 1.5), (2.0, 2.03), (-0.2, 0.1), (2.9, 3.5), (1.7, 1.6)]
-    out = clean_segments(segments, SegmentHygiene(min_gap_s=0.05, min_speech_s=0.05), 3.0)
+def test_hygiene_merges_drops_and_clips_with_a_note_per_repair():
+    segments = [(0.5, 1.0), (1.02, 1.5), (2.0, 2.03), (-0.2, 0.1), (2.9, 3.5), (1.6, 1.6)]
+    out, notes = clean_segments(
+        segments, SegmentHygiene(min_gap_s=0.05, min_speech_s=0.05), 3.0, "f"
+    )
     assert out == [(0.0, 0.1), (0.5, 1.5), (2.9, 3.0)]
-    assert clean_segments(segments, RAW, None)[0] == (0.0, 0.1)
-    assert clean_segments([(0.0, 1.0), (0.5, 2.0)]) == [(0.0, 2.0)]
+    assert notes == [
+        "f: 1 zero-length (or clipped-away) segments dropped",
+        "f: 2 segments clipped to the session [0, 3.000] s",
+    ]  # the 0.02 s gap filled and the 0.03 s click dropped are hygiene, not repairs
+    assert clean_segments(segments, RAW, None)[0][0] == (0.0, 0.1)
+    assert clean_segments([(0.0, 1.0), (0.5, 2.0)], origin="g") == (
+        [(0.0, 2.0)],
+        ["g: 1 overlapping segments merged"],
+    )
+    assert clean_segments([(0.0, 1.0), (1.0, 2.0)], RAW) == ([(0.0, 1.0), (1.0, 2.0)], [])
+
+
+@pytest.mark.parametrize(
+    "segment, message",
+    [
+        ((1.0, 0.5), "ends .* before it starts"),
+        ((0.0, float("nan")), "not a finite number"),
+        ((0.0, float("inf")), "not a finite number"),
+        ((500.0, 510.0), "outside the session"),  # starts 490 s after a 10 s session
+        ((-40.0, -20.0), "outside the session"),
+    ],
+)
+def test_hygiene_rejects_impossible_segments(segment, message):
+    with pytest.raises(AnnotationFormatError, match=f"^vad_a.txt: .*{message}"):
+        clean_segments([(0.1, 0.2), segment], duration_s=10.0, origin="vad_a.txt")
+
+
+def test_hygiene_slack_grows_with_the_session():
+    hygiene = SegmentHygiene()
+    assert hygiene.slack_s(60.0) == 10.0 and hygiene.slack_s(1200.0) == 120.0
+    out, notes = clean_segments([(1250.0, 1260.0), (5.0, 6.0)], hygiene, 1200.0, "x")
+    assert out == [(5.0, 6.0)] and notes == ["x: 1 zero-length (or clipped-away) segments dropped"]
 
 
 def test_flags_to_segments():
@@ -179,16 +215,13 @@ def test_silero_without_extra_says_how_to_install(tmp_path):
     except ImportError:
         pass
     write_wav(tmp_path / "a.wav", 16000, "PCM_16")
-    from vapdata.va import detect_speech
 
     with pytest.raises(VASourceError, match=r"mmvap\[silero\]"):
         detect_speech(tmp_path / "a.wav", VadSettings(backend="silero"))
 
 
 def test_nova_prefers_an_annotator_both_speakers_have(tmp_path):
-    from trees import voiceactivity
 
-    from vapdata.annotations.nova import write_annotation
 
     folder = layout_a_session(tmp_path, "001_2016-03-17_Paris", 1)
     shifted = [(s + 0.05, e + 0.05) for s, e in segments_for(1)[0]]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_build import FAST, build, make_session
+from helpers import FAST, build, make_session
 
 from vapdata.cli import main as vapdata_main
 
@@ -61,3 +61,34 @@ def test_inspect_refuses_an_unknown_session(shards, capsys):
 def test_index_without_parts_is_a_clear_error(shards, capsys):
     assert vapdata_main(["index", str(shards)]) == 2
     assert "--part" in capsys.readouterr().err
+
+
+def test_inspect_png_into_a_missing_folder_is_a_one_line_error(shards, tmp_path, capsys):
+    png = tmp_path / "no" / "such" / "sheet.png"
+    assert vapdata_main(["inspect", str(shards), "--png", str(png)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not exist" in err[0] and str(png.parent) in err[0]
+
+
+def test_verify_lists_corpus_sessions_that_were_never_built(tmp_path, capsys):
+    corpus, out = tmp_path / "corpus", tmp_path / "shards"
+    assert vapdata_main(["synth", "--out", str(corpus), "--sessions", "2", "--minutes", "0.1",
+                         "--complete"]) == 0  # fmt: skip
+    assert vapdata_main(["build", "noxi", "--root", str(corpus), "--out", str(out), "--no-progress",
+                         "--sessions", "noxi/001", "--chunk-s", "8", "--window-s", "4"]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert vapdata_main(["verify", str(out), "--no-progress"]) == 0  # built sessions are fine
+    out_text = capsys.readouterr().out
+    assert "WARN noxi/026: in the noxi corpus" in out_text and "never built" in out_text
+    assert "noxi/001:" not in out_text
+
+
+def test_quiet_hides_warnings_of_commands_but_not_their_results(tmp_path, capsys):
+    sessions = [make_session(tmp_path / "corpus", n) for n in (1, 2, 3)]
+    shards = tmp_path / "shards"
+    assert build(sessions, shards, config=FAST).ok
+    assert vapdata_main(["splits", "--shards", str(shards), "--out", str(tmp_path / "s.json"), "-q"]) == 0
+    captured = capsys.readouterr()
+    assert "train" in captured.out and "WARNING" not in captured.err
+    assert vapdata_main(["splits", "--shards", str(shards), "--out", str(tmp_path / "t.json")]) == 0
+    assert "WARNING" in capsys.readouterr().err  # 3 sessions: splits warns about small groups

@@ -2,31 +2,14 @@
 
 from __future__ import annotations
 
-from fractions import Fraction
 from pathlib import Path
 
 import av
 import numpy as np
 import pytest
+from helpers import expected_sources, write_gray_video
 
 from vapdata.media.video import VideoError, gray_array, iter_timeline_frames, probe_video
-
-MS = Fraction(1, 1000)
-
-
-def write_gray_video(path: Path, frames: list[np.ndarray], times_ms: list[int]) -> Path:
-    """Write gray frames losslessly (FFV1 in MKV) at the given presentation times."""
-    height, width = frames[0].shape
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("ffv1", rate=30)
-        stream.width, stream.height, stream.pix_fmt = width, height, "gray"
-        stream.time_base = MS
-        for array, pts in zip(frames, times_ms, strict=True):
-            frame = av.VideoFrame.from_ndarray(array, format="gray")
-            frame.pts, frame.time_base = pts, MS
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode())
-    return path
 
 
 def write_level_video(path: Path, times_ms: list[int], size: tuple[int, int] = (48, 32)) -> Path:
@@ -34,22 +17,6 @@ def write_level_video(path: Path, times_ms: list[int], size: tuple[int, int] = (
     width, height = size
     frames = [np.full((height, width), level, np.uint8) for level in range(len(times_ms))]
     return write_gray_video(path, frames, times_ms)
-
-
-def expected_sources(times_ms: list[int], n_out: int, fps: int = 25) -> list[int]:
-    """Per output i: the latest source frame whose time is before the slot's end (i + 1/2)/fps.
-
-    Outputs before the first frame show what the first occupied output shows.
-    """
-    shown = [
-        max(
-            (k for k, t in enumerate(times_ms) if t * MS < Fraction(2 * i + 1, 2 * fps)),
-            default=None,
-        )
-        for i in range(n_out)
-    ]
-    first = next(k for k in shown if k is not None)
-    return [first if k is None else k for k in shown]
 
 
 def levels(stream) -> list[int]:

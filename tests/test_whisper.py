@@ -11,6 +11,7 @@ from transformers.models.whisper.modeling_whisper import WhisperEncoder as HFWhi
 
 from vapmodel.backbones.causal import set_causal
 from vapmodel.backbones.checkpoints import CheckpointError
+from vapmodel.backbones.streaming import StreamState, set_context_frames
 from vapmodel.backbones.whisper import (
     WHISPER_SIZES,
     WhisperDims,
@@ -22,7 +23,7 @@ from vapmodel.backbones.whisper import (
 WIDTH, HEADS, LAYERS, MELS = 64, 4, 2, 80
 MEL_FRAMES = 100  # 1 s: 50 encoder frames
 
-# openai-whisper encoder names -> transformers' (reference.md §5), written out independently.
+# openai-whisper encoder names -> transformers' (../shared/docs/reference.md §5), written out independently.
 OPENAI_TO_HF = {
     "attn.query": "self_attn.q_proj",
     "attn.key": "self_attn.k_proj",
@@ -292,3 +293,42 @@ def test_real_sizes_match_transformers_parameter_counts():
             theirs = HFWhisperEncoder(config)
         n_ours = sum(p.numel() for p in ours.parameters()) + ours.positional_embedding.numel()
         assert n_ours == sum(p.numel() for p in theirs.parameters()), size
+
+
+# ---------------------------------------------------------------- bounded context, streaming
+
+
+def streamed(module, x: torch.Tensor, sizes: list[int], out_dim: int = -1) -> torch.Tensor:
+    """``module`` fed ``x`` chunk by chunk along its last axis in one stream."""
+    state, outputs, start = StreamState(), [], 0
+    with torch.no_grad(), state.active():
+        for size in sizes:
+            outputs.append(module(x[..., start : start + size]))
+            start += size
+    return torch.cat(outputs, dim=out_dim)
+
+
+def test_causal_log_mel_floor_follows_the_recent_maximum_and_streams():
+    audio = torch.randn(1, 640 * 20) * 0.01
+    audio[:, :640] *= 1e4  # a loud first frame raises the max - 8 floor for a while only
+    log_mel = WhisperLogMel(80, causal=True)
+    later = audio[:, 640 * 6 :]  # the same frames without the loud start
+    assert not torch.allclose(log_mel(audio)[..., 4 * 12 :], log_mel(later)[..., 4 * 6 :])  # unbounded: for ever
+    set_context_frames(log_mel, 5)
+    bounded = log_mel(audio)
+    torch.testing.assert_close(bounded[..., 4 * 12 :], log_mel(later)[..., 4 * 6 :], rtol=0, atol=1e-6)
+    torch.testing.assert_close(streamed(log_mel, audio, [640, 1280, 640 * 17]), bounded, rtol=0, atol=1e-6)
+
+
+def test_causal_encoder_uses_one_position_so_it_runs_past_30_s_and_streams(mel):
+    torch.manual_seed(0)
+    encoder = WhisperEncoder(WhisperDims(n_ctx=10, width=WIDTH, heads=HEADS, layers=LAYERS), causal=True).eval()
+    set_context_frames(encoder, 3)  # attention to the last 6 encoder frames
+    with torch.no_grad():
+        whole = encoder(mel)  # 50 encoder frames > n_ctx = 10
+        later = encoder(mel[..., 40:])  # the same audio, 20 encoder frames later in the window
+    assert whole.shape == (2, 50, WIDTH)
+    # shift-invariant with a bounded receptive field: far enough in, the window start does not matter
+    torch.testing.assert_close(later[:, 20:], whole[:, 40:], atol=1e-5, rtol=0)
+    per_video_frame = [4] * (MEL_FRAMES // 4)  # one video frame (4 mel frames) per step
+    torch.testing.assert_close(streamed(encoder, mel, per_video_frame, out_dim=1), whole, atol=1e-5, rtol=0)

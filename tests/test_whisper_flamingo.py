@@ -8,11 +8,16 @@ import argparse
 import pytest
 import torch
 
+from vapdata.faces.crop import DEFAULT_CROP, mouth_roi
 from vapmodel.backbones import build_backbone
 from vapmodel.backbones.avhubert import AVHUBERT_SIZES, AVHubertVisualEncoder
 from vapmodel.backbones.checkpoints import CheckpointError
 from vapmodel.backbones.whisper import WHISPER_SIZES, WhisperEncoder
-from vapmodel.backbones.whisper_flamingo import WhisperFlamingo, WhisperFlamingoConfig
+from vapmodel.backbones.whisper_flamingo import (
+    WhisperFlamingo,
+    WhisperFlamingoConfig,
+    build_whisper_flamingo,
+)
 from vapmodel.lora import apply_lora, merge_lora
 
 FRAMES = 10  # 0.4 s
@@ -285,3 +290,8 @@ def test_real_size_is_built_from_its_parts():
         + 256
     )
     assert count(model) == expected
+
+
+def test_mouth_region_follows_the_crop_preset_of_the_shards():
+    assert build_whisper_flamingo(size="tiny").config.mouth_roi == mouth_roi(DEFAULT_CROP)
+    assert build_whisper_flamingo(size="tiny", crop="head").config.mouth_roi == mouth_roi("head")

@@ -2,7 +2,7 @@
 
 Every tree is a few sessions with ~1 s of audio per speaker and known speech segments
 written in the format of its layout, so tests can check discovery and that VA read back
-equals what was written. Videos are placeholder files (scan does not decode them).
+equals what was written. Videos are three black 16x16 frames: scan probes them.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import soundfile as sf
 
 from vapdata.annotations.nova import Annotation, Label, annotation_filename, write_annotation
 from vapdata.annotations.vadtxt import write_vad_txt
+from vapdata.synth.face import write_video
 
 AUDIO_S = 1.2
 ROLES = ("expert", "novice")
@@ -43,10 +44,10 @@ def write_wav(path: Path, rate: int = 48000, subtype: str = "PCM_24", seconds: f
     return path
 
 
-def write_placeholder(path: Path) -> Path:
+def write_tiny_video(path: Path) -> Path:
+    """A real, readable MP4 of three black 16x16 frames (~1 ms to write)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(b"\x00\x00\x00\x18ftypisom")
-    return path
+    return write_video(path, iter([np.zeros((16, 16, 3), np.uint8)] * 3), 25, 16, 16)
 
 
 def voiceactivity(segments, role: str, annotator: str = "gold") -> Annotation:
@@ -65,8 +66,8 @@ def layout_a_session(root: Path, folder: str, number: int, rate: int = 48000,
             subtype = "PCM_24" if rate == 48000 else "PCM_16"
             write_wav(session / f"{role}.audio.wav", rate, subtype, segments=segments)
         if f"{role}.video" not in missing:
-            write_placeholder(session / f"{role}.video.mp4")
-            write_placeholder(session / f"{role}.video[crop].mp4")
+            write_tiny_video(session / f"{role}.video.mp4")
+            write_tiny_video(session / f"{role}.video[crop].mp4")
         (session / f"{role}.face.stream").write_text("<stream/>")
         (session / f"{role}.face.stream~").write_bytes(b"\x00" * 8)
         if f"{role}.voiceactivity" not in missing:

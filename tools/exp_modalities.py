@@ -20,9 +20,12 @@ import argparse
 import json
 from pathlib import Path
 
+from vapdata.events import EVENT_TYPES
 from vapmodel.config import load_config
-from vapmodel.evaluate import EVENT_TYPES, evaluate_run, write_json
-from vapmodel.train import DONE_FILE, train
+from vapmodel.evaluate import evaluate_run
+from vapmodel.reports import write_json
+from vapmodel.runs import DONE_FILE
+from vapmodel.train import train
 
 MODALITIES = ("audio", "video", "av")
 

@@ -2,29 +2,35 @@
 
 Every stream (both speakers' audio and video) starts at t = 0 and the session is cut to
 the shortest one, in whole video frames, so audio samples = 640 x frames by construction.
-The audio-video offset of each speaker is estimated by cross-correlating mouth-region
-activity (opening and closing) in the face crops with the audio energy of the same
-speaker; it is reported, and
-applied to the video only when asked (:func:`shift_frames`).
+The audio-video offset of each speaker is estimated by cross-correlating how open the
+mouth looks in the face crops with the audio energy of the same speaker, and says whether
+it can be trusted (:class:`OffsetEstimate`); it is reported, and applied to the video only
+when asked and reliable (:func:`shift_frames`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from vapdata.shards import FRAME_HZ, SAMPLE_RATE, samples_per_frame
+from vapdata.constants import FRAME_HZ, SAMPLE_RATE
+from vapdata.faces.crop import DEFAULT_CROP, CropPreset, crop_preset
+from vapdata.shards.layout import samples_per_frame
 
 MISMATCH_WARN_S = 1.0
-MAX_LAG_S = 1.0
+# The offset rule, calibrated on real GRID faces (tools/calibrate_av_offsets.py, docs/build.md):
+MAX_LAG_S = 2.0  # lags searched: +-2 s; a best lag within EDGE_FRAMES of the end is not trusted
+EDGE_FRAMES = 2
 MIN_OFFSET_FRAMES = 250  # 10 s of frames with a face and audio before an offset is trusted
-MIN_PEAK_CORRELATION = 0.1
-# mouth region of a square face crop with margin: rows and columns as fractions
-MOUTH_ROWS = (0.60, 0.90)
-MOUTH_COLS = (0.25, 0.75)
+HIGHPASS_FRAMES = 7  # both signals minus their 0.28 s running mean: syllables, not drifts
+NULL_SHIFTS = 40  # audio circularly shifted this many times by >= 1 s beyond the lag range
+NULL_MARGIN_S = 1.0
+MIN_SIGNIFICANCE = 3.5  # peak >= null peaks' mean + 3.5 of their standard deviations
+MAX_HALF_DEFICIT = 0.06  # in each half, the correlation at the offset is within 0.06 of that half's best
+MOUTH_HEIGHT = 0.5  # the mouth box is half as high as the lips are wide
 
 
 @dataclass
@@ -84,19 +90,22 @@ def common_timeline(
 # --- per-frame features for the offset -------------------------------------------------
 
 
-def mouth_activity(crops: np.ndarray, present: np.ndarray) -> np.ndarray:
-    """(F,) how open the mouth looks: mouth-region darkness relative to the crop; NaN without a face.
+def mouth_activity(
+    crops: np.ndarray, present: np.ndarray, preset: str | CropPreset = DEFAULT_CROP
+) -> np.ndarray:
+    """(F,) how open the mouth looks: mouth-box darkness relative to the crop; NaN without a face.
 
-    An open mouth shows a dark cavity, so the mean of the whole crop minus the mean of
-    the mouth region rises and falls with speech; subtracting the crop mean removes
-    lighting changes. (Frame-difference motion of the same region was tried first and
-    located the offset less accurately on the synthetic corpus: it peaks at both the
-    opening and the closing of the mouth.)
+    An open mouth shows a dark cavity, so the mean of the whole crop minus the mean of a
+    box around the lips rises and falls with speech; subtracting the crop mean removes
+    lighting changes. The box is centred where the crop ``preset`` puts the mouth (measured
+    on GRID, ``vapdata.faces.crop``), as wide as the lips and half as high.
     """
     crops = np.asarray(crops)
+    preset = crop_preset(preset)
     size_y, size_x = crops.shape[1:3]
-    rows = slice(int(MOUTH_ROWS[0] * size_y), int(MOUTH_ROWS[1] * size_y))
-    cols = slice(int(MOUTH_COLS[0] * size_x), int(MOUTH_COLS[1] * size_x))
+    half_w, half_h = preset.mouth_width / 2, preset.mouth_width * MOUTH_HEIGHT / 2
+    rows = slice(int((preset.mouth_row - half_h) * size_y), int((preset.mouth_row + half_h) * size_y))
+    cols = slice(int((preset.mouth_col - half_w) * size_x), int((preset.mouth_col + half_w) * size_x))
     whole = crops.reshape(len(crops), -1).mean(axis=1, dtype=np.float64)
     mouth = crops[:, rows, cols].reshape(len(crops), -1).mean(axis=1, dtype=np.float64)
     activity = (whole - mouth).astype(np.float32)
@@ -112,14 +121,23 @@ def audio_energy(audio: np.ndarray, frame_hz: int = FRAME_HZ) -> np.ndarray:
     return np.log(np.sqrt((frames**2).mean(axis=1)) + 1e-5).astype(np.float32)
 
 
+# --- the estimate ----------------------------------------------------------------------
+
+
 @dataclass
 class OffsetEstimate:
-    """How much later the video is than the audio (seconds; negative: video early)."""
+    """How much later the video is than the audio (seconds; negative: video early).
+
+    ``peak``: correlation at the offset; ``frames``: frames with a face and audio used;
+    ``reliable``: the offset passed every check of :func:`estimate_av_offset`, else
+    ``reason`` says which failed and the offset is not a fact (never applied).
+    """
 
     offset_s: float
-    correlation: float
-    frames_used: int
+    peak: float
+    frames: int
     reliable: bool
+    reason: str = ""
 
     @property
     def shift_frames(self) -> int:
@@ -127,9 +145,10 @@ class OffsetEstimate:
         return shift_frames(self)
 
     def to_json(self) -> dict:
-        out = asdict(self)
-        out["offset_s"] = round(self.offset_s, 4)
-        out["correlation"] = round(self.correlation, 4)
+        out = {"offset_s": round(self.offset_s, 4), "peak": round(self.peak, 4),
+               "frames": self.frames, "reliable": self.reliable}
+        if self.reason:
+            out["reason"] = self.reason
         return out
 
 
@@ -140,40 +159,109 @@ def estimate_av_offset(
     max_lag_s: float = MAX_LAG_S,
     min_frames: int = MIN_OFFSET_FRAMES,
 ) -> OffsetEstimate:
-    """Lag of mouth activity behind audio energy by normalised cross-correlation.
+    """Lag of mouth activity behind audio energy, and whether it can be trusted.
 
-    The lag with the highest correlation over ±``max_lag_s`` (refined to sub-frame
-    precision by a parabola through the peak) is the offset. Frames without a face
-    (NaN activity) are left out. Too few frames or a weak peak give ``reliable=False``.
+    Both signals are high-passed (minus their running mean over HIGHPASS_FRAMES) and
+    correlated (Pearson, frames with a face only) at every lag in +-``max_lag_s``; the
+    best lag, refined to sub-frame precision by a parabola, is the offset. It is
+    ``reliable`` only when all of these hold (thresholds calibrated on real GRID faces,
+    see docs/build.md):
+
+    - at least ``min_frames`` frames with a face and audio;
+    - the best lag is not within EDGE_FRAMES of the searched range (the peak may lie beyond);
+    - the peak stands out from chance: it exceeds the mean best correlation of the same
+      search with the audio circularly shifted far out of the range (NULL_SHIFTS times)
+      by MIN_SIGNIFICANCE of their standard deviations;
+    - both halves of the usable frames agree: in each, the correlation at the offset
+      (+-1 frame) is within MAX_HALF_DEFICIT of that half's own best.
     """
     n = min(len(activity), len(energy))
-    motion = np.asarray(activity[:n], np.float64)
-    energy = np.asarray(energy[:n], np.float64)
-    valid = ~np.isnan(motion) & ~np.isnan(energy)
+    motion = _highpass(np.asarray(activity[:n], np.float64))
+    energy = _highpass(np.asarray(energy[:n], np.float64))
+    frames = int((~np.isnan(motion) & ~np.isnan(energy)).sum())
     max_lag = int(round(max_lag_s * frame_hz))
-    if valid.sum() < max(min_frames, 2 * max_lag + 3):
-        return OffsetEstimate(0.0, 0.0, int(valid.sum()), False)
-    lags = np.arange(-max_lag, max_lag + 1)
-    scores = np.array([_lagged_correlation(motion, energy, valid, lag) for lag in lags])
+    null_shifts = _null_shifts(n, max_lag, int(round(NULL_MARGIN_S * frame_hz)))
+    if frames < max(min_frames, 2 * max_lag + 3) or not len(null_shifts):
+        return OffsetEstimate(0.0, 0.0, frames, False, f"only {frames} frames with a face and audio")
+    scores = _correlation_by_lag(motion, energy, max_lag)
     if np.isnan(scores).all():  # a constant signal (a still picture, digital silence)
-        return OffsetEstimate(0.0, 0.0, int(valid.sum()), False)
+        return OffsetEstimate(0.0, 0.0, frames, False, "no variation in the mouth or the audio")
     best = int(np.nanargmax(scores))
-    offset = float(lags[best]) + _parabolic_peak(scores, best)
+    offset = (best - max_lag + _parabolic_peak(scores, best)) / frame_hz
     peak = float(scores[best])
-    reliable = peak >= MIN_PEAK_CORRELATION and 0 < best < len(lags) - 1
-    return OffsetEstimate(offset / frame_hz, peak, int(valid.sum()), reliable)
+    reason = _doubt(motion, energy, scores, best, max_lag, null_shifts)
+    return OffsetEstimate(offset, peak, frames, not reason, reason)
 
 
-def _lagged_correlation(motion: np.ndarray, energy: np.ndarray, valid: np.ndarray, lag: int) -> float:
-    """Pearson correlation of motion[t + lag] with energy[t] over frames valid in both."""
-    if lag >= 0:
-        m, e, v = motion[lag:], energy[: len(energy) - lag], valid[lag:] & valid[: len(valid) - lag]
-    else:
-        m, e, v = motion[:lag], energy[-lag:], valid[:lag] & valid[-lag:]
-    m, e = m[v], e[v]
-    if len(m) < 3 or m.std() == 0 or e.std() == 0:
-        return float("nan")
-    return float(np.corrcoef(m, e)[0, 1])
+def _doubt(
+    motion: np.ndarray, energy: np.ndarray, scores: np.ndarray, best: int, max_lag: int, null_shifts: np.ndarray
+) -> str:
+    """Why the peak at index ``best`` of ``scores`` is not trusted ("" when it is)."""
+    if min(best, len(scores) - 1 - best) < EDGE_FRAMES:
+        return "best lag at the end of the searched range"
+    null = np.array([_highest(_correlation_by_lag(motion, np.roll(energy, s), max_lag)) for s in null_shifts])
+    significance = (scores[best] - null.mean()) / max(float(null.std()), 1e-9)
+    if not significance >= MIN_SIGNIFICANCE:
+        return f"peak not above chance ({significance:.1f} sd of shifted-audio peaks, need {MIN_SIGNIFICANCE:g})"
+    usable = np.flatnonzero(~np.isnan(motion) & ~np.isnan(energy))
+    half = int(usable[len(usable) // 2])  # each half holds half of the usable frames
+    for part in (slice(0, half), slice(half, None)):
+        part_scores = _correlation_by_lag(motion[part], energy[part], max_lag)
+        deficit = _highest(part_scores) - _highest(part_scores[max(best - 1, 0) : best + 2])
+        if not deficit <= MAX_HALF_DEFICIT:
+            return "the two halves of the span disagree"
+    return ""
+
+
+def _highest(scores: np.ndarray) -> float:
+    """The largest defined score; NaN when none is (no overlap of a face and audio)."""
+    defined = scores[~np.isnan(scores)]
+    return float(defined.max()) if defined.size else float("nan")
+
+
+def _highpass(signal: np.ndarray, width: int = HIGHPASS_FRAMES) -> np.ndarray:
+    """``signal`` minus its running mean over ``width`` frames, NaN (no face) left out and kept."""
+    valid = ~np.isnan(signal)
+    window = np.ones(width)
+    sums = np.convolve(np.where(valid, signal, 0.0), window, mode="same")
+    counts = np.convolve(valid.astype(np.float64), window, mode="same")
+    out = signal - sums / np.maximum(counts, 1.0)
+    out[counts <= width // 2] = np.nan  # too few neighbours for a mean
+    return out
+
+
+def _null_shifts(n: int, max_lag: int, margin: int) -> np.ndarray:
+    """Circular shifts of the audio that put every searched lag >= ``margin`` frames off the truth."""
+    low, high = max_lag * 2 + margin, n - max_lag * 2 - margin
+    return np.linspace(low, high, NULL_SHIFTS).astype(int) if high > low else np.zeros(0, int)
+
+
+def _correlation_by_lag(motion: np.ndarray, energy: np.ndarray, max_lag: int) -> np.ndarray:
+    """Pearson correlation of motion[t + lag] with energy[t] for lag in -max_lag..max_lag.
+
+    Only frames where both are defined count; computed for all lags at once from
+    masked cross-correlations (FFT) of the sums Pearson needs. NaN where fewer than 3
+    frames overlap or a side is constant.
+    """
+    valid_m, valid_e = ~np.isnan(motion), ~np.isnan(energy)
+    m, e = np.where(valid_m, motion, 0.0), np.where(valid_e, energy, 0.0)
+    vm, ve = valid_m.astype(np.float64), valid_e.astype(np.float64)
+    size = 1 << int(np.ceil(np.log2(2 * len(motion) + 1)))
+
+    def xcorr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        full = np.fft.irfft(np.fft.rfft(a, size) * np.conj(np.fft.rfft(b, size)), size)
+        return np.concatenate([full[size - max_lag :], full[: max_lag + 1]])
+
+    count = np.round(xcorr(vm, ve))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_m, mean_e = xcorr(m, ve) / count, xcorr(vm, e) / count
+        cov = xcorr(m, e) / count - mean_m * mean_e
+        var_m = xcorr(m * m, ve) / count - mean_m**2
+        var_e = xcorr(vm, e * e) / count - mean_e**2
+        scores = cov / np.sqrt(var_m * var_e)
+    constant = (count < 3) | (var_m <= 1e-12 * np.maximum(1.0, mean_m**2)) | (var_e <= 1e-12 * np.maximum(1.0, mean_e**2))
+    scores[constant | ~np.isfinite(scores)] = np.nan
+    return scores
 
 
 def _parabolic_peak(scores: np.ndarray, best: int) -> float:
@@ -188,5 +276,27 @@ def _parabolic_peak(scores: np.ndarray, best: int) -> float:
 
 
 def shift_frames(estimate: OffsetEstimate, frame_hz: int = FRAME_HZ) -> int:
-    """Whole frames by which to delay the video start so it lines up with the audio."""
+    """Whole frames by which to delay the video start so it lines up with the audio (0 unless reliable)."""
     return int(round(estimate.offset_s * frame_hz)) if estimate.reliable else 0
+
+
+def unapplied_shift_warnings(estimates: Sequence[OffsetEstimate], speakers: Sequence[str]) -> list[str]:
+    """Report lines for the speakers whose video ``--av-shift`` leaves alone (unreliable estimate)."""
+    return [
+        f"speaker {speaker}: A/V offset not reliable ({estimate.reason}); its video is not shifted"
+        for speaker, estimate in zip(speakers, estimates)
+        if not estimate.reliable
+    ]
+
+
+def describe_offsets(records: Sequence[Mapping] | None, speakers: Sequence[str]) -> str:
+    """One line part for ``inspect``: reliable offsets as numbers, the others marked unreliable."""
+    if not records:
+        return "A/V offsets not recorded"
+    parts = []
+    for speaker, record in zip(speakers, records):
+        if record.get("reliable"):
+            parts.append(f"{speaker} {record['offset_s']:+.2f} s")
+        else:
+            parts.append(f"{speaker} unreliable (best guess {record['offset_s']:+.2f} s)")
+    return "A/V offsets " + ", ".join(parts)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ def build_parser(
 
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    add_verbosity_arguments(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     chosen = _chosen_command(argv, commands)
     for command in commands:
@@ -51,6 +53,7 @@ def build_parser(
             description=command.help,
             formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         )
+        add_verbosity_arguments(p, default=argparse.SUPPRESS)  # also accepted after the command
         if command.name == chosen:
             module = importlib.import_module(command.module)
             module.add_arguments(p)
@@ -65,6 +68,7 @@ def run_cli(
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(prog, description, commands, argv)
     args = parser.parse_args(argv)
+    configure_logging(prog, args.verbose, args.quiet)
     try:
         return int(args._run(args) or 0)
     except CommandError as error:
@@ -73,6 +77,38 @@ def run_cli(
     except KeyboardInterrupt:
         print(f"{prog} {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def add_verbosity_arguments(parser: argparse.ArgumentParser, default: object = None) -> None:
+    """``-v/--verbose`` (debug messages too) and ``-q/--quiet`` (errors only)."""
+    parser.add_argument("-v", "--verbose", action="count", default=0 if default is None else default,
+                        help="more messages (debug details)")
+    parser.add_argument("-q", "--quiet", action="store_true", default=False if default is None else default,
+                        help="errors only, no notes or warnings (progress bars stay; --no-progress hides them)")
+
+
+def configure_logging(prog: str, verbose: int = 0, quiet: bool = False) -> None:
+    """Messages of the library's loggers to stderr as ``prog: level: message``: info by
+    default, debug with ``-v``, errors only with ``-q``."""
+    level = logging.ERROR if quiet else logging.DEBUG if verbose else logging.INFO
+    handler = _CliHandler()
+    handler.setFormatter(logging.Formatter(f"{prog}: %(levelname)s: %(message)s"))
+    for name in ("vapdata", "vapmodel"):
+        logger = logging.getLogger(name)
+        logger.handlers = [h for h in logger.handlers if not isinstance(h, _CliHandler)] + [handler]
+        logger.setLevel(level)
+
+
+class _CliHandler(logging.StreamHandler):
+    """The handler :func:`configure_logging` installs (replaced, not stacked, on a rerun).
+
+    It writes to the ``sys.stderr`` of the moment, so a caller that swaps stderr (tests,
+    progress-bar wrappers) still gets the messages.
+    """
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
 
 
 # --- argument types: validate at parse time so errors name the flag -----------------

@@ -10,13 +10,18 @@ from __future__ import annotations
 
 import json
 import os
+from collections import defaultdict
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+import numpy as np
+
+from vapdata.constants import FRAME_HZ, INDEX_NAME
 from vapdata.fsutil import atomic_write_bytes
 
-FORMAT_VERSION = 1
-INDEX_NAME = "index.jsonl"
+FORMAT_VERSION = 2  # the shard format's number (2: crop boxes, crop preset, face look-ahead)
+READABLE_FORMATS = (1, 2)
+FORMAT1_FACE_LOOKAHEAD = 18  # format-1 shards: the former offline face pipeline's look-ahead
 PARTIAL_PREFIX = "index.part-"
 
 
@@ -71,15 +76,28 @@ class IndexEntry:
     def from_json(cls, record: dict) -> IndexEntry:
         """Entry from a JSON object; refuses a format version this tool does not know."""
         version = record.get("format_version", FORMAT_VERSION)
-        if version != FORMAT_VERSION:
+        if version not in READABLE_FORMATS:
             raise SessionIndexError(
-                f"session {record.get('id')!r} has index format_version {version}; this "
-                f"tool reads version {FORMAT_VERSION}: rebuild the shards or upgrade the tool"
+                f"session {record.get('id')!r} has index format_version {version}; this tool "
+                f"reads versions {', '.join(map(str, READABLE_FORMATS))}: rebuild the shards or "
+                "upgrade the tool"
             )
         known = {f.name for f in fields(cls)} - {"extra"}
         kwargs = {k: v for k, v in record.items() if k in known}
         extra = {k: v for k, v in record.items() if k not in known}
         return cls(**kwargs, extra=extra)
+
+
+def face_lookahead_of(shards_dir: str | os.PathLike) -> int:
+    """The most video frames after frame t that any session's face crops at t may use.
+
+    0: causal crops (a causal model may train on them); format-1 sessions count as
+    :data:`FORMAT1_FACE_LOOKAHEAD`, the look-ahead of the pipeline that built them.
+    """
+    return max(
+        (int(e.extra.get("face_lookahead", FORMAT1_FACE_LOOKAHEAD)) for e in read_index(shards_dir)),
+        default=0,
+    )
 
 
 def index_path(shards_dir: str | os.PathLike) -> Path:
@@ -184,3 +202,30 @@ def _check_unique(entries: list[IndexEntry], where: str) -> None:
         if entry.id in seen:
             raise SessionIndexError(f"session {entry.id!r} appears twice in {where}")
         seen.add(entry.id)
+
+
+def session_va(entry: IndexEntry) -> np.ndarray:
+    """(n_frames, 2) VA of a session from its index segments (the objective's conversion)."""
+    from vapdata.va import segments_to_va
+
+    va = segments_to_va([entry.va_segments["a"], entry.va_segments["b"]], entry.duration_s, FRAME_HZ)
+    return va[: entry.n_frames]
+
+
+def language_summary(entries: list[IndexEntry]) -> dict[str, dict]:
+    """Per language: sessions, hours, face coverage, VA shares and event counts."""
+    from vapdata.events import session_stats
+
+    table: dict[str, dict] = defaultdict(lambda: {"sessions": 0, "hours": 0.0, "coverage": [],
+                                                  "speech": [], "overlap": 0.0, "events": {}})
+    for entry in entries:
+        row = table[entry.language or "unknown"]
+        stats = session_stats(session_va(entry), FRAME_HZ)
+        row["sessions"] += 1
+        row["hours"] += entry.hours
+        row["coverage"] += list(entry.face_coverage)
+        row["speech"].append(np.array(stats["speaking_time_s"]) / max(stats["duration_s"], 1e-9))
+        row["overlap"] += stats["state_time_s"]["both"]
+        for name, count in stats["event_counts"].items():
+            row["events"][name] = row["events"].get(name, 0) + count
+    return dict(sorted(table.items()))

@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from vapdata import __version__
+from vapdata.constants import SPLITS_NAME
 from vapdata.fsutil import atomic_write_bytes
 
 N_GROUPS = 10
 MIN_SESSIONS = 3  # one each for train, validation and test
 SPLITS = ("train", "val", "test")
-SPLITS_NAME = "splits.json"
 FORMAT = "vapdata-splits"
 FORMAT_VERSION = 1
 UNKNOWN_LANGUAGE = "unknown"

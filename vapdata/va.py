@@ -12,9 +12,11 @@ Sources, tried in this order by ``source="auto"`` (both speakers must have the s
    look active and one is ``crosstalk_margin_db`` quieter than the other, the quieter one
    is taken as the partner's leakage into the microphone and dropped.
 
-Every source goes through the same :class:`SegmentHygiene`; the source used is recorded
-(e.g. ``nova:voiceactivity:gold``, ``vad:webrtc``). Frames come from the objective's
-segment-to-frame rule (:func:`vapmodel.objective.segments_to_va`).
+Every source goes through the same :class:`SegmentHygiene`, which also validates the
+segments against the session duration and records every repair it makes
+(:attr:`SessionVA.warnings`); the source used is recorded (e.g.
+``nova:voiceactivity:gold``, ``vad:webrtc``). Frames come from the objective's
+segment-to-frame rule (:func:`segments_to_va` below).
 """
 
 from __future__ import annotations
@@ -34,10 +36,12 @@ from vapdata.annotations.nova import (
     read_annotation,
 )
 from vapdata.annotations.vadtxt import speech_segments
+from vapdata.annotations.validate import AnnotationFormatError, check_span
 from vapdata.media.audio import audio_info, iter_audio_blocks
 from vapdata.session import Session, Speaker
 
-SOURCES = ("nova", "transcript", "vadtxt", "vad")
+ANNOTATION_SOURCES = ("nova", "transcript", "vadtxt")  # read from files, no audio decoded
+SOURCES = (*ANNOTATION_SOURCES, "vad")
 DEFAULT_SCHEMES = ("voiceactivity", "va")  # tried when no scheme is named ("va": manifests)
 SPEECH_ITEM = "VOICE"
 VAD_BACKENDS = ("webrtc", "silero")
@@ -61,11 +65,24 @@ class SegmentHygiene:
     - ``min_speech_s`` (0.05): speech stretches shorter than this (after merging) are
       dropped as clicks; every backchannel is longer.
     - ``clip`` (True): segments are clipped to [0, session duration].
+    - ``range_slack_s`` (10) / ``range_slack_fraction`` (0.1): a segment lying wholly
+      more than ``max(range_slack_s, range_slack_fraction x duration)`` outside
+      [0, duration] fails the session (wrong file or time unit, not a small offset).
+
+    Repairs are always noted (:func:`clean_segments`): zero-length rows dropped,
+    segments clipped to the session, overlapping segments merged. Filling short gaps and
+    dropping clicks are the documented hygiene and are not noted.
     """
 
     min_gap_s: float = 0.05
     min_speech_s: float = 0.05
     clip: bool = True
+    range_slack_s: float = 10.0
+    range_slack_fraction: float = 0.1
+
+    def slack_s(self, duration_s: float) -> float:
+        """How far outside [0, duration] a segment may start or end and still be clipped."""
+        return max(self.range_slack_s, self.range_slack_fraction * duration_s)
 
 
 @dataclass(frozen=True)
@@ -106,12 +123,17 @@ def segments_to_va(
 
 @dataclass
 class SessionVA:
-    """Speech segments of speaker A and B, and where they came from."""
+    """Speech segments of speaker A and B, and where they came from.
+
+    ``warnings``: what the readers and the hygiene repaired (the build reports them as
+    the session's warnings); ``notes``: facts about the source (e.g. the cross-talk guard).
+    """
 
     segments: tuple[Segments, Segments]
     source: str
     duration_s: float | None = None
     notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     def frames(self, frame_hz: float, duration_s: float | None = None) -> np.ndarray:
         """(N, 2) uint8 VA frames at ``frame_hz`` by the objective's conversion."""
@@ -129,23 +151,73 @@ class SessionVA:
 
 
 def clean_segments(
-    segments: Segments, hygiene: SegmentHygiene | None = None, duration_s: float | None = None
-) -> Segments:
-    """Sorted, clipped, merged (short gaps filled) and filtered (short speech dropped)."""
+    segments: Segments,
+    hygiene: SegmentHygiene | None = None,
+    duration_s: float | None = None,
+    origin: str = "segments",
+) -> tuple[Segments, list[str]]:
+    """Validated, sorted, clipped, merged and filtered segments, plus a note per repair.
+
+    ``origin`` (the file they were read from) starts every note and error. Raises
+    AnnotationFormatError for a non-finite time, an end before its start, or a segment
+    wholly outside the session by more than the hygiene's slack.
+    """
     hygiene = hygiene or SegmentHygiene()
-    spans = sorted((float(s), float(e)) for s, e in segments)
+    spans = sorted(check_span(float(s), float(e), origin) for s, e in segments)
+    if duration_s is not None:
+        _check_range(spans, float(duration_s), hygiene, origin)
+    repairs = _RepairCounts()
     if hygiene.clip:
-        upper = np.inf if duration_s is None else float(duration_s)
-        spans = [(max(0.0, s), min(upper, e)) for s, e in spans]
+        spans = _clipped(spans, duration_s, repairs)
     merged: Segments = []
     for start, end in spans:
         if end <= start:
-            continue
-        if merged and start - merged[-1][1] < hygiene.min_gap_s:
+            repairs.zero_length += 1
+        elif merged and start - merged[-1][1] < hygiene.min_gap_s:
+            repairs.overlaps += start < merged[-1][1]
             merged[-1] = (merged[-1][0], max(merged[-1][1], end))
         else:
             merged.append((start, end))
-    return [(s, e) for s, e in merged if e - s >= hygiene.min_speech_s]
+    kept = [(s, e) for s, e in merged if e - s >= hygiene.min_speech_s]
+    return kept, repairs.notes(origin, duration_s)
+
+
+@dataclass
+class _RepairCounts:
+    """How many segments the hygiene had to repair, by kind."""
+
+    zero_length: int = 0
+    clipped: int = 0
+    overlaps: int = 0
+
+    def notes(self, origin: str, duration_s: float | None) -> list[str]:
+        bounds = f"[0, {duration_s:.3f}] s" if duration_s is not None else "t >= 0"
+        texts = [
+            (self.zero_length, "zero-length (or clipped-away) segments dropped"),
+            (self.clipped, f"segments clipped to the session {bounds}"),
+            (self.overlaps, "overlapping segments merged"),
+        ]
+        return [f"{origin}: {count} {text}" for count, text in texts if count]
+
+
+def _clipped(spans: Segments, duration_s: float | None, repairs: _RepairCounts) -> Segments:
+    upper = np.inf if duration_s is None else duration_s
+    out = []
+    for start, end in spans:
+        clipped = (max(0.0, start), min(upper, end))
+        repairs.clipped += clipped != (start, end) and clipped[1] > clipped[0]
+        out.append(clipped)
+    return out
+
+
+def _check_range(spans: Segments, duration_s: float, hygiene: SegmentHygiene, origin: str) -> None:
+    slack = hygiene.slack_s(duration_s)
+    for start, end in spans:
+        if end < -slack or start > duration_s + slack:
+            raise AnnotationFormatError(
+                f"{origin}: segment {start:g}..{end:g} s lies outside the session "
+                f"(0..{duration_s:.3f} s, ±{slack:g} s allowed): wrong file or time unit?"
+            )
 
 
 # --- the sources -----------------------------------------------------------------------
@@ -187,7 +259,18 @@ def _annotation_speech(annotation: Annotation) -> Segments:
     return annotation.segments()
 
 
-def _nova_source(session: Session, scheme: str | None, annotator: str | None):
+@dataclass
+class _RawVA:
+    """What one source read, before hygiene: per speaker its segments and their file."""
+
+    tracks: tuple[Segments, Segments]
+    label: str
+    origins: tuple[Path, Path]
+    notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _nova_source(session: Session, scheme: str | None, annotator: str | None) -> _RawVA | None:
     files = [_nova_files(s, scheme, annotator) for s in session.speakers]
     if not all(files):
         return None
@@ -197,30 +280,31 @@ def _nova_source(session: Session, scheme: str | None, annotator: str | None):
     ]
     names = {parse_annotation_filename(p)[2] or "-" for p in chosen}
     label = f"nova:{annotations[0].scheme}:{'+'.join(sorted(names))}"
-    notes = [w for a in annotations for w in a.warnings]
-    return tuple(_annotation_speech(a) for a in annotations), label, notes
-
-
-def _transcript_source(session: Session):
-    if not all(s.transcript for s in session.speakers):
-        return None
-    return (
-        tuple(read_transcript(s.transcript).segments() for s in session.speakers),
-        "transcript",
-        [],
+    tracks = tuple(_annotation_speech(a) for a in annotations)
+    return _RawVA(
+        tracks, label, tuple(chosen), warnings=[w for a in annotations for w in a.warnings]
     )
 
 
-def _vadtxt_source(session: Session):
+def _transcript_source(session: Session) -> _RawVA | None:
+    if not all(s.transcript for s in session.speakers):
+        return None
+    files = tuple(s.transcript for s in session.speakers)
+    return _RawVA(tuple(read_transcript(f).segments() for f in files), "transcript", files)
+
+
+def _vadtxt_source(session: Session) -> _RawVA | None:
     if not all(s.vad_txt for s in session.speakers):
         return None
-    return tuple(speech_segments(s.vad_txt) for s in session.speakers), "vadtxt", []
+    files = tuple(s.vad_txt for s in session.speakers)
+    return _RawVA(tuple(speech_segments(f) for f in files), "vadtxt", files)
 
 
-def _vad_source(session: Session, settings: VadSettings):
+def _vad_source(session: Session, settings: VadSettings) -> _RawVA | None:
     if not all(s.audio for s in session.speakers):
         return None
-    activity = [detect_speech(s.audio, settings) for s in session.speakers]
+    files = tuple(s.audio for s in session.speakers)
+    activity = [detect_speech(f, settings) for f in files]
     flags = [a.flags for a in activity]
     notes = []
     if settings.crosstalk_margin_db is not None:
@@ -228,7 +312,7 @@ def _vad_source(session: Session, settings: VadSettings):
         notes.append(f"cross-talk guard dropped {dropped[0]} A and {dropped[1]} B frames")
     hop = activity[0].hop_s
     segments = tuple(flags_to_segments(f, hop) for f in flags)
-    return segments, f"vad:{settings.backend}", notes
+    return _RawVA(segments, f"vad:{settings.backend}", files, notes)
 
 
 def available_sources(
@@ -255,7 +339,9 @@ def session_va(
 ) -> SessionVA:
     """Speech segments of both speakers from ``source`` ("auto" = first available).
 
-    ``duration_s`` (default: the shorter speaker audio, if any) bounds the clipping.
+    ``duration_s`` (default: the shorter speaker audio, if any) bounds the clipping and
+    the range check. A damaged or implausible annotation raises AnnotationFormatError
+    naming the file; every repair is listed in the result's ``warnings``.
     """
     if source != "auto" and source not in SOURCES:
         raise ValueError(
@@ -271,14 +357,22 @@ def session_va(
     for name in SOURCES if source == "auto" else (source,):
         found = readers[name]()
         if found is not None:
-            raw, label, notes = found
-            cleaned = tuple(clean_segments(track, hygiene, duration) for track in raw)
-            return SessionVA(cleaned, label, duration, list(notes))
+            return _cleaned(found, hygiene, duration)
     wanted = "any VA source" if source == "auto" else f"VA source {source!r}"
     raise VASourceError(
         f"{session.id}: {wanted} is not available for both speakers "
         f"(available: {', '.join(available_sources(session, scheme, annotator)) or 'none'})"
     )
+
+
+def _cleaned(raw: _RawVA, hygiene: SegmentHygiene | None, duration: float | None) -> SessionVA:
+    """The source's tracks through the hygiene, its repairs added to the warnings."""
+    tracks, warnings = [], list(raw.warnings)
+    for track, origin in zip(raw.tracks, raw.origins):
+        segments, repairs = clean_segments(track, hygiene, duration, str(origin))
+        tracks.append(segments)
+        warnings.extend(repairs)
+    return SessionVA(tuple(tracks), raw.label, duration, list(raw.notes), warnings)
 
 
 def session_duration(session: Session) -> float | None:

@@ -10,8 +10,12 @@ from vapdata.cliutil import Command, run_cli
 COMMANDS = (
     Command("train", "vapmodel.commands.train", "Train MM-VAP on vapdata shards (one split or fold)."),
     Command("evaluate", "vapmodel.commands.evaluate", "Score turn-taking events of a trained model on a split."),
+    Command("cache", "vapmodel.commands.cache", "Cache the frozen frontend's features of built shards (faster training)."),
     Command("cv", "vapmodel.commands.cv", "k-fold cross-validation: train and evaluate every fold, mean ± std tables."),
     Command("plot", "vapmodel.commands.plot", "Plot VA, p_now and p_future of one session with its events."),
+    Command("report", "vapmodel.commands.report", "The paper's tables (I, II, IV) from cv outputs, markdown or LaTeX."),
+    Command("predict", "vapmodel.commands.predict", "Per-frame predictions of a run on a recording, manifest or built session."),
+    Command("serve", "vapmodel.commands.serve", "Stream a run live over WebSocket (40 ms frames in, JSON out)."),
 )
 
 DESCRIPTION = (

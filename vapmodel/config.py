@@ -1,13 +1,15 @@
 """Run configuration: nested dataclasses filled from a YAML file plus ``--set key=value`` overrides.
 
 Packaged configs live in ``vapmodel/configs/<name>.yaml`` (``tiny``, ``talknet``,
-``whisper_flamingo_small``, ``cpc_resnet``); ``load_config`` accepts such a name or a
-path. Every run writes its resolved config next to its checkpoints so a checkpoint can be
+``whisper_flamingo_small``, ``cpc_resnet`` and the paper profiles ``paper_*``);
+``load_config`` accepts such a name or a path, and ``backbone=NAME`` (``--backbone``)
+starts from that backbone's packaged config. Every run writes its resolved config next to its checkpoints so a checkpoint can be
 rebuilt without the file it came from. Unknown keys are errors, never silently ignored.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,10 +17,19 @@ from typing import Any
 
 import yaml
 
+from vapdata.constants import FRAME_HZ
+from vapmodel.backbone_names import BACKBONES
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 DEFAULT_CONFIG = "talknet"
 MODALITIES = ("av", "audio", "video")
 FINETUNE_MODES = ("lora", "frozen", "full")
+# The packaged config each backbone name stands for (``--backbone NAME``).
+BACKBONE_CONFIGS = {"talknet": "talknet", "whisper_flamingo": "whisper_flamingo_small", "cpc_resnet": "cpc_resnet"}
+# Settings that belong to a backbone: taken from its packaged config when a config written
+# for another backbone is moved to it (``--config tiny --backbone cpc_resnet``).
+BACKBONE_SETTINGS = {"model": ("finetune", "lora_r", "lora_alpha"), "data": ("batch_size",)}
+SHARED_BACKBONE_OPTIONS = ("size",)  # backbone options every factory takes (tiny or base)
 
 
 class ConfigError(ValueError):
@@ -62,7 +73,7 @@ class LossConfig:
 class DataConfig:
     """Windows, selection and loader settings."""
 
-    frame_hz: int = 25
+    frame_hz: int = FRAME_HZ  # must equal the shards' rate
     context_s: float = 10.0  # model input per window
     future_s: float = 2.0  # extra VA after the context for the labels of its last frames
     stride_s: float = 0.5
@@ -74,6 +85,7 @@ class DataConfig:
     corpora: list[str] = field(default_factory=list)  # empty: every corpus in the index
     languages: list[str] = field(default_factory=list)  # empty: every language
     fold: int = 0
+    feature_cache: str | None = None  # `vapmodel cache --out` folder: frozen-frontend features (vapmodel.cache)
 
 
 @dataclass
@@ -99,6 +111,8 @@ class EvalConfig:
 
     step_s: float = 0.5  # frames predicted per window; each frame sees >= context - step of past
     batch_size: int = 16
+    lookahead_s: float = 0.5  # non-causal models: every frame sees exactly this much future (ours)
+    balance_seed: int = 0  # seed of the balanced protocol's subsampling
 
 
 @dataclass
@@ -140,15 +154,59 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
     )
 
 
-def load_config(name_or_path: str | Path | None = None, overrides: list[str] | tuple = ()) -> Config:
-    """Config from a packaged name or file (default: the paper's TalkNet), then ``key=value`` overrides."""
-    path = resolve_config_path(name_or_path or DEFAULT_CONFIG)
-    data = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path} must hold a mapping of sections, got {type(data).__name__}")
+def load_config(
+    name_or_path: str | Path | None = None, overrides: list[str] | tuple = (), backbone: str | None = None
+) -> Config:
+    """Config from a packaged name or file, then ``key=value`` overrides.
+
+    Without a name: ``backbone``'s packaged config (:data:`BACKBONE_CONFIGS`), else the
+    paper's TalkNet. A named config written for another backbone than ``backbone`` is
+    moved to it (:func:`for_backbone`).
+    """
+    if backbone is not None and backbone not in BACKBONE_CONFIGS:
+        raise ConfigError(f"unknown backbone {backbone!r}; choose one of {', '.join(BACKBONES)}")
+    default = BACKBONE_CONFIGS[backbone] if backbone else DEFAULT_CONFIG
+    data = read_config_file(name_or_path or default)
+    if backbone is not None:
+        data = for_backbone(data, backbone)
     for override in overrides:
         apply_override(data, override)
     return Config.from_dict(data)
+
+
+def read_config_file(name_or_path: str | Path) -> dict[str, Any]:
+    """The mapping of sections in a packaged or user config file."""
+    path = resolve_config_path(name_or_path)
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} must hold a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def for_backbone(data: dict[str, Any], backbone: str) -> dict[str, Any]:
+    """Config ``data`` with ``backbone`` as its backbone.
+
+    A config written for another backbone keeps its other settings, but the backbone's
+    options (except ``size``), fine-tuning mode, LoRA r/alpha and batch size come from
+    ``backbone``'s packaged config: another backbone's checkpoint keys or LoRA rank
+    would be wrong for it.
+    """
+    section = data.get("backbone") or {}
+    if section.get("name", BackboneConfig.name) == backbone:
+        return data
+    packaged = read_config_file(BACKBONE_CONFIGS[backbone])
+    moved = copy.deepcopy(data)
+    shared = {k: v for k, v in (section.get("options") or {}).items() if k in SHARED_BACKBONE_OPTIONS}
+    options = (packaged.get("backbone") or {}).get("options") or {}
+    moved["backbone"] = {"name": backbone, "options": {**options, **shared}}
+    for name, keys in BACKBONE_SETTINGS.items():
+        target = moved.setdefault(name, {})
+        source = packaged.get(name) or {}
+        for key in keys:
+            target.pop(key, None)
+            if key in source:
+                target[key] = source[key]
+    return moved
 
 
 def apply_override(data: dict[str, Any], override: str) -> None:
@@ -178,6 +236,7 @@ def validate(config: Config) -> None:
         (0.0 <= config.data.swap_prob <= 1.0, "data.swap_prob must be in [0, 1]"),
         (config.train.epochs >= 1, "train.epochs must be >= 1"),
         (config.eval.step_s > 0 and config.eval.step_s < config.data.context_s, "eval.step_s must be in (0, data.context_s)"),
+        (0 <= config.eval.lookahead_s < config.data.context_s, "eval.lookahead_s must be in [0, data.context_s)"),
     ]
     for ok, message in checks:
         if not ok:

@@ -9,15 +9,15 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from vapdata.events import EVENT_TYPES
 from vapmodel.config import Config
-from vapmodel.evaluate import EVENT_TYPES, evaluate_run, write_json, write_text
-from vapmodel.train import DONE_FILE, tool_versions, train
+from vapmodel.evaluate import evaluate_run
+from vapmodel.reports import mean_std, summary_table, write_json, write_text
+from vapmodel.runs import DONE_FILE, LAST_CHECKPOINT, tool_versions
+from vapmodel.train import train
 
 SUMMARY_METRICS = ("accuracy", "f1", "balanced_accuracy")
 
@@ -35,24 +35,16 @@ def run_fold(config: Config, shards: Path, out: Path, fold: int, progress: bool 
     config = copy.deepcopy(config)
     config.data.fold = fold
     if not (run_dir / DONE_FILE).is_file():
-        resume = (run_dir / "checkpoints" / "last.ckpt").is_file()
+        resume = (run_dir / LAST_CHECKPOINT).is_file()
         train(config, shards, run_dir, resume=resume, progress=progress)
     report = evaluate_run(run_dir, shards, "test", fold, progress=progress)
     write_json(report_path, report)
     return report
 
 
-def mean_std(values: list[float]) -> dict[str, float | int]:
-    """Mean and sample standard deviation of the finite values (NaN when none)."""
-    finite = [v for v in values if v is not None and not math.isnan(v)]
-    if not finite:
-        return {"mean": float("nan"), "std": float("nan"), "n": 0}
-    std = float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0
-    return {"mean": float(np.mean(finite)), "std": std, "n": len(finite)}
-
-
 def summarise(reports: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per event type and language (plus "all"): mean ± std over folds of each metric, fixed and tuned."""
+    """Per event type and language (plus "all"): mean ± std over folds of each metric, fixed,
+    tuned and under the balanced protocol."""
     summary: dict[str, Any] = {}
     for name in EVENT_TYPES:
         languages = sorted({lang for r in reports for lang in r[name]["per_language"]})
@@ -62,26 +54,10 @@ def summarise(reports: list[dict[str, Any]]) -> dict[str, Any]:
             scores = [s for s in scores if s is not None]
             entry = {m: mean_std([s[m] for s in scores]) for m in SUMMARY_METRICS}
             entry["tuned_f1"] = mean_std([s["tuned"]["f1"] for s in scores if "tuned" in s])
+            entry["balanced_f1"] = mean_std([s["balanced"]["f1"] for s in scores if "balanced" in s])
             entry["support"] = int(sum(sum(s["support"]) for s in scores))
             summary[name][lang] = entry
     return summary
-
-
-def summary_table(summary: dict[str, Any], title: str) -> str:
-    """Markdown: one row per event type and language, mean ± std over folds."""
-    lines = [f"### {title}", "", "| event | language | support | accuracy | F1 | balanced acc. | tuned F1 | folds |",
-             "|---|---|---|---|---|---|---|---|"]
-    for name in EVENT_TYPES:
-        for lang, entry in summary[name].items():
-            cells = [_pm(entry[m]) for m in (*SUMMARY_METRICS, "tuned_f1")]
-            lines.append(f"| {name} | {lang} | {entry['support']} | {' | '.join(cells)} | {entry['f1']['n']} |")
-    return "\n".join(lines) + "\n"
-
-
-def _pm(stat: dict[str, float]) -> str:
-    if math.isnan(stat["mean"]):
-        return "–"
-    return f"{stat['mean']:.3f} ± {stat['std']:.3f}"
 
 
 def cross_validate(config: Config, shards: Path, out: Path, folds: int, progress: bool = True) -> dict[str, Any]:

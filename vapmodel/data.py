@@ -7,6 +7,10 @@
       -> seeded shuffle buffer -> speaker swap (audio, faces, masks, VA together)
       -> batches -> backbone input features (MFCC / log-mel, computed in the worker)
 
+With a feature cache (vapmodel.cache) the chunks come from the cache shards and carry the
+frozen frontend's outputs instead of faces; raw windows carry the frontend's lead-in
+frames (vapmodel.frontend), so both give every frame the same frontend output.
+
 Every rank gets the same number of batches per epoch (DDP needs it): each
 (rank, worker) slot cycles through its shards until it has produced its quota, which
 comes from the window count of the whole split. Evaluation streams go through every
@@ -16,11 +20,9 @@ window once, in order, without augmentation.
 from __future__ import annotations
 
 import json
-import math
 import random
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +32,9 @@ import webdataset as wds
 from torch import Tensor
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from vapdata.shards import ChunkLayout, decode_sample
+from vapdata.constants import BUILD_CONFIG_NAME
+from vapdata.index import IndexEntry
+from vapdata.shards import ChunkLayout, ChunkSpan, decode_sample, iter_indexed_samples
 from vapmodel.backbones.base import SAMPLES_PER_FRAME
 from vapmodel.config import DataConfig
 
@@ -48,6 +52,7 @@ class WindowSpec:
     future_frames: int = 50
     stride_s: float = 0.5
     layout: ChunkLayout = ChunkLayout()
+    lead_frames: int = 0  # frames before each window for the backbone's frontend (vapmodel.frontend)
 
     @classmethod
     def from_config(cls, config: DataConfig, layout: ChunkLayout | None = None) -> WindowSpec:
@@ -65,32 +70,15 @@ class WindowSpec:
     def window_frames(self) -> int:
         return self.context_frames + self.future_frames
 
-    @property
-    def stride_frames(self) -> Fraction:
-        return Fraction(self.stride_s).limit_denominator(1000) * self.frame_hz
-
-
-def window_starts(chunk_index: int, chunk_start: int, n_frames: int, spec: WindowSpec) -> list[int]:
-    """Chunk-relative start frames of the windows this chunk owns.
-
-    Windows start at session frame ``floor(j · stride_s · frame_hz)`` (multiples of the
-    stride in session time; at 25 Hz a 0.5 s stride alternates 12 and 13 frames). A
-    chunk owns the windows that start before the next chunk does and fit inside it.
-    """
-    stride = spec.stride_frames
-    next_chunk = spec.layout.window_start_frame((chunk_index + 1) * spec.layout.windows_per_chunk)
-    j = math.ceil(chunk_start / stride)
-    starts = []
-    while (start := math.floor(j * stride)) < next_chunk and start - chunk_start + spec.window_frames <= n_frames:
-        local = start - chunk_start
-        starts.append(local)
-        j += 1
-    return starts
+    def window_starts(self, chunk: ChunkSpan, layout: ChunkLayout | None = None) -> list[int]:
+        """Chunk-relative start frames of the windows ``chunk`` owns (the grid rule of
+        ``layout``, the chunk's own; ``self.layout`` when not given)."""
+        return (layout or self.layout).windows_in_chunk(chunk, self.window_frames, self.stride_s)
 
 
 def layout_from_build_config(shards_dir: Path) -> ChunkLayout:
     """The chunk layout the shards were built with (``build_config.json``), else the default."""
-    path = Path(shards_dir) / "build_config.json"
+    path = Path(shards_dir) / BUILD_CONFIG_NAME
     found = _find_layout(json.loads(path.read_text())) if path.is_file() else None
     return ChunkLayout(**found) if found else ChunkLayout()
 
@@ -106,9 +94,24 @@ def _find_layout(node: Any) -> dict | None:
     return None
 
 
-def count_windows(n_frames: int, spec: WindowSpec) -> int:
-    """Windows of a session of ``n_frames``, as the loader cuts them from its chunks."""
-    return sum(len(window_starts(c.index, c.start_frame, c.n_frames, spec)) for c in spec.layout.chunks(n_frames))
+def count_windows(n_frames: int, spec: WindowSpec, layout: ChunkLayout | None = None) -> int:
+    """Windows of a session of ``n_frames`` built with ``layout`` (default
+    ``spec.layout``), as the loader cuts them from its chunks."""
+    layout = layout or spec.layout
+    return sum(len(spec.window_starts(chunk, layout)) for chunk in layout.chunks(n_frames))
+
+
+def session_layout(entry: IndexEntry, default: ChunkLayout) -> ChunkLayout:
+    """The chunk layout a session was built with (its index entry; ``default`` for
+    entries written before layouts were recorded per session)."""
+    found = entry.extra.get("chunk_layout")
+    return ChunkLayout(**found) if found else default
+
+
+def meta_layout(meta: dict, default: ChunkLayout) -> ChunkLayout:
+    """The chunk layout a sample was built with (its ``meta.json``), else ``default``."""
+    found = meta.get("layout")
+    return ChunkLayout(**found) if found else default
 
 
 def audio_channels_first(audio: np.ndarray) -> np.ndarray:
@@ -124,17 +127,29 @@ def audio_channels_first(audio: np.ndarray) -> np.ndarray:
 
 
 def cut_windows(chunk: Any, spec: WindowSpec) -> Iterator[dict[str, Any]]:
-    """Windows of one decoded chunk: inputs over the context, VA over context + future."""
+    """Windows of one decoded chunk: inputs over the context, VA over context + future.
+
+    A chunk of the feature cache (``chunk.frontend``, see vapmodel.cache) gives the cached
+    frontend outputs of the window instead of its faces; a raw chunk gives the faces, and
+    with ``spec.lead_frames`` the faces of the frames before the window (see :func:`lead_in`).
+    """
     audio = audio_channels_first(chunk.audio)
-    faces = np.asarray(chunk.faces)  # (2, F, 112, 112) uint8
     mask = np.asarray(chunk.mask, dtype=bool)  # (F, 2)
     va = np.asarray(chunk.va, dtype=np.float32)  # (F, 2)
     meta = chunk.meta
-    for start in window_starts(int(meta["chunk_index"]), int(meta["start_frame"]), len(va), spec):
+    cached = getattr(chunk, "frontend", None)
+    faces = None if cached is not None else np.asarray(chunk.faces)  # (2, F, 112, 112) uint8
+    first = int(meta["start_frame"])
+    span = ChunkSpan(int(meta["chunk_index"]), first, first + len(va), spec.frame_hz)
+    for start in spec.window_starts(span, meta_layout(meta, spec.layout)):
         end = start + spec.context_frames
+        if cached is not None:
+            inputs = {"frontend": {name: value[:, start:end] for name, value in cached.items()}}
+        else:
+            inputs = {"faces": faces[:, start:end], **lead_in(faces, start, spec.lead_frames)}
         yield {
             "audio": audio[:, start * SAMPLES_PER_FRAME : end * SAMPLES_PER_FRAME],
-            "faces": faces[:, start:end],
+            **inputs,
             "face_mask": mask[start:end],
             "va": va[start : start + spec.window_frames],
             "session": meta["session"],
@@ -143,11 +158,26 @@ def cut_windows(chunk: Any, spec: WindowSpec) -> Iterator[dict[str, Any]]:
         }
 
 
+def lead_in(faces: np.ndarray, start: int, frames: int) -> dict[str, Any]:
+    """The ``frames`` face frames before ``start`` (zeros before the chunk start) and how many are real."""
+    if not frames:
+        return {}
+    real = min(frames, start)
+    lead = np.zeros((faces.shape[0], frames, *faces.shape[2:]), faces.dtype)
+    lead[:, frames - real :] = faces[:, start - real : start]
+    return {"lead_faces": lead, "lead": real}
+
+
 def swap_window(window: dict[str, Any]) -> dict[str, Any]:
-    """The window with speakers A and B exchanged in audio, faces, face masks and VA together."""
+    """The window with speakers A and B exchanged in audio, faces (or cached frontend
+    outputs), face masks and VA together."""
     swapped = dict(window)
     swapped["audio"] = window["audio"][::-1]
-    swapped["faces"] = window["faces"][::-1]
+    for key in ("faces", "lead_faces"):
+        if key in window:
+            swapped[key] = window[key][::-1]
+    if "frontend" in window:
+        swapped["frontend"] = {name: value[::-1] for name, value in window["frontend"].items()}
     swapped["face_mask"] = window["face_mask"][:, ::-1]
     swapped["va"] = window["va"][:, ::-1]
     return swapped
@@ -169,34 +199,53 @@ def shuffle_buffer(items: Iterable[Any], size: int, rng: random.Random) -> Itera
 
 def collate_windows(windows: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack windows into tensors: audio (B, 2, S), faces (B, 2, T, H, W), va (B, T + future, 2)."""
-    def stack(key: str) -> Tensor:
-        return torch.from_numpy(np.stack([np.ascontiguousarray(w[key]) for w in windows]))
+    def stack(arrays: list[np.ndarray]) -> Tensor:
+        return torch.from_numpy(np.stack([np.ascontiguousarray(a) for a in arrays]))
 
+    first = windows[0]
+    inputs = {key: stack([w[key] for w in windows]) for key in ("faces", "lead_faces") if key in first}
+    if "lead" in first:
+        inputs["lead"] = torch.tensor([w["lead"] for w in windows])
+    if "frontend" in first:
+        inputs["frontend"] = {name: stack([w["frontend"][name] for w in windows]) for name in first["frontend"]}
     return {
-        "audio": stack("audio"),
-        "faces": stack("faces"),
-        "face_mask": stack("face_mask"),
-        "va": stack("va"),
+        "audio": stack([w["audio"] for w in windows]),
+        **inputs,
+        "face_mask": stack([w["face_mask"] for w in windows]),
+        "va": stack([w["va"] for w in windows]),
         "session": [w["session"] for w in windows],
         "language": [w["language"] for w in windows],
         "start_s": torch.tensor([w["start_s"] for w in windows]),
     }
 
 
+MODEL_INPUTS = ("audio", "faces", "lead_faces", "lead", "frontend")  # what a feature function reads
+
+
 def add_features(batch: dict[str, Any], features_fn: FeatureFn | None) -> dict[str, Any]:
-    """Replace raw audio and faces by backbone input features (kept raw when no function)."""
+    """Replace the raw inputs by backbone input features (kept raw when no function).
+
+    The function gets ``audio`` and ``faces`` (None for cached windows) and, when the
+    batch has them, the lead-in faces or the cached frontend outputs as keywords
+    (see vapmodel.frontend.WindowFeatures).
+    """
     if features_fn is None:
         return batch
+    extras = {key: batch[key] for key in MODEL_INPUTS[2:] if key in batch}
     with torch.no_grad():
-        features = features_fn(batch["audio"], batch["faces"])
-    rest = {k: v for k, v in batch.items() if k not in ("audio", "faces")}
+        features = features_fn(batch["audio"], batch.get("faces"), **extras)
+    rest = {k: v for k, v in batch.items() if k not in MODEL_INPUTS}
     return {**rest, "features": features}
 
 
-def decode_chunks(urls: Iterable[str]) -> Iterator[Any]:
-    """Decoded chunks (vapdata.shards.Chunk) of the tar shards ``urls``, in order."""
-    for sample in wds.tarfile_to_samples()(iter([{"url": url} for url in urls])):
-        yield decode_sample(sample)
+SampleDecoder = Callable[[dict], Any]
+
+
+def decode_chunks(urls: Iterable[str], decode: SampleDecoder = decode_sample) -> Iterator[Any]:
+    """Decoded chunks of the tar shards ``urls``, in order (vapdata.shards.Chunk by default;
+    the feature cache passes its own decoder)."""
+    for sample in iter_indexed_samples(urls):  # sizes and sample counts checked against the index
+        yield decode(sample)
 
 
 def worker_slot(split_ranks: bool = True) -> tuple[int, int]:
@@ -235,10 +284,12 @@ class WindowStream(IterableDataset):
         swap_prob: float = 0.0,
         shuffle_size: int = 0,
         split_ranks: bool = True,
+        decode: SampleDecoder = decode_sample,
     ) -> None:
         super().__init__()
         if not urls:
             raise ValueError("no shards to read")
+        self.decode = decode
         self.urls = sorted(urls)
         self.spec = spec
         self.batch_size = batch_size
@@ -249,9 +300,11 @@ class WindowStream(IterableDataset):
         self.shuffle_size = shuffle_size
         self.split_ranks = split_ranks
         self.epoch = 0
+        self._passes = 0  # passes since set_epoch: persistent workers never see set_epoch again
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
+        self._passes = 0
 
     def __len__(self) -> int:
         """Batches per epoch on this rank (training streams only; evaluation streams are unsized)."""
@@ -264,8 +317,10 @@ class WindowStream(IterableDataset):
         return self.batches_per_rank is not None
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
+        epoch = self.epoch + self._passes
+        self._passes += 1
         slot, n_slots = worker_slot(self.split_ranks or self.training)
-        windows = self._training_windows(slot, n_slots) if self.training else self._eval_windows(slot, n_slots)
+        windows = self._training_windows(epoch, slot, n_slots) if self.training else self._eval_windows(slot, n_slots)
         batches = wds.batched(self.batch_size, collation_fn=collate_windows, partial=not self.training)(windows)
         if self.training:
             _, world, _, _ = wds.utils.pytorch_worker_info()
@@ -275,25 +330,26 @@ class WindowStream(IterableDataset):
             yield add_features(batch, self.features_fn)
 
     def _eval_windows(self, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
-        for chunk in decode_chunks(self.urls[slot::n_slots]):
+        for chunk in decode_chunks(self.urls[slot::n_slots], self.decode):
             yield from cut_windows(chunk, self.spec)
 
-    def _training_windows(self, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
-        rng = random.Random(f"{self.seed}-{self.epoch}-{slot}")
+    def _training_windows(self, epoch: int, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
+        rng = random.Random(f"{self.seed}-{epoch}-{slot}")
         windows = (
-            swap_window(w) if rng.random() < self.swap_prob else w for w in self._cycled_windows(slot, n_slots)
+            swap_window(w) if rng.random() < self.swap_prob else w
+            for w in self._cycled_windows(epoch, slot, n_slots)
         )
         return shuffle_buffer(windows, self.shuffle_size, rng) if self.shuffle_size > 1 else windows
 
-    def _cycled_windows(self, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
+    def _cycled_windows(self, epoch: int, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
         """Windows of this slot's shards, reshuffled on every pass, forever (the quota ends the epoch)."""
         order = list(self.urls)
-        random.Random(f"{self.seed}-{self.epoch}").shuffle(order)  # same order on every rank
+        random.Random(f"{self.seed}-{epoch}").shuffle(order)  # same order on every rank
         mine = order[slot::n_slots] or [order[slot % len(order)]]
-        rng = random.Random(f"{self.seed}-{self.epoch}-{slot}-shards")
+        rng = random.Random(f"{self.seed}-{epoch}-{slot}-shards")
         while True:
             produced = 0
-            for chunk in decode_chunks(mine):
+            for chunk in decode_chunks(mine, self.decode):
                 for window in cut_windows(chunk, self.spec):
                     produced += 1
                     yield window
@@ -326,9 +382,14 @@ class EpochDataLoader(DataLoader):
 def make_loader(
     stream: WindowStream, num_workers: int, epoch_fn: Callable[[], int] | None = None
 ) -> EpochDataLoader:
-    """A loader over ``stream`` with as many workers as there are shards to share (at most)."""
+    """A loader over ``stream`` with as many workers as there are shards to share (at most).
+
+    Workers decode, cut windows and compute features; they persist across epochs (the
+    stream counts its passes, so each epoch still shuffles anew) and batches are pinned
+    for the copy to a GPU.
+    """
     workers = min(num_workers, len(stream.urls))
     return EpochDataLoader(
         stream, epoch_fn=epoch_fn, num_workers=workers, pin_memory=torch.cuda.is_available(),
-        prefetch_factor=2 if workers else None,
+        prefetch_factor=2 if workers else None, persistent_workers=workers > 0,
     )

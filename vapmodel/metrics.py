@@ -19,10 +19,11 @@ import torch
 from torchmetrics.functional.classification import (
     multiclass_accuracy,
     multiclass_f1_score,
+    multiclass_precision,
     multiclass_recall,
 )
 
-from vapmodel.events import EventSamples
+from vapdata.events import EventSamples
 
 THRESHOLD_GRID = tuple(round(0.01 * k, 2) for k in range(1, 100))
 FIXED_THRESHOLD = 0.5
@@ -56,6 +57,37 @@ def binary_metrics(
         balanced_accuracy=float(np.nanmean(per_class)),
         support=support,
     )
+
+
+def per_class_metrics(
+    preds: Sequence[float] | np.ndarray,
+    labels: Sequence[int] | np.ndarray,
+    threshold: float,
+    names: tuple[str, str],
+) -> dict[str, dict]:
+    """Precision, recall, F1 and support of each class, named ``names`` (label 0 first).
+
+    A class without samples, or never predicted, has NaN where its score is undefined.
+    """
+    labels_t = torch.as_tensor(np.asarray(labels), dtype=torch.int64)
+    support = [int((labels_t == c).sum()) for c in (0, 1)]
+    if len(labels_t) == 0:
+        return {name: {"precision": float("nan"), "recall": float("nan"), "f1": float("nan"), "support": 0}
+                for name in names}  # fmt: skip
+    decided = _decide(preds, threshold)
+    predicted = [int((decided == c).sum()) for c in (0, 1)]
+    scores = {kind: fn(decided, labels_t, num_classes=2, average="none").tolist()
+              for kind, fn in (("precision", multiclass_precision), ("recall", multiclass_recall),
+                               ("f1", multiclass_f1_score))}  # fmt: skip
+    result = {}
+    for c, name in enumerate(names):
+        result[name] = {
+            "precision": scores["precision"][c] if predicted[c] else float("nan"),
+            "recall": scores["recall"][c] if support[c] else float("nan"),
+            "f1": scores["f1"][c] if support[c] or predicted[c] else float("nan"),
+            "support": support[c],
+        }
+    return result
 
 
 def weighted_f1(decided: torch.Tensor, labels: torch.Tensor) -> float:

@@ -12,7 +12,10 @@ Shapes (B batch, T frames at the model rate, 2 speakers, D = ``ModelConfig.dim``
 
 The inter-speaker layers are shared between the speakers, so swapping the speakers'
 inputs swaps their streams. Causal by default: with ``causal: false`` every attention
-also looks ahead within the context limit (the paper's non-causal setting).
+also looks ahead within the context limit (the paper's non-causal setting). A causal
+model bounds its backbone by the same context limit (every attention, windowed
+statistic and recurrent window; see docs/backbones.md) and runs incrementally, one
+frame at a time, through :mod:`vapmodel.stream` with the same outputs as :meth:`MMVAP.predict`.
 """
 
 from __future__ import annotations
@@ -24,11 +27,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from vapdata.constants import NO_FACE_GREY
 from vapmodel.backbones.base import Backbone
+from vapmodel.backbones.streaming import attention_mask, cached_attention, set_context_frames
 from vapmodel.config import Config, LossConfig, ModelConfig
+from vapmodel.frontend import encode as encode_backbone
 from vapmodel.objective import VAPCodec, semantic_loss, va_loss, vap_loss
-
-MID_GREY = 128  # what the shards hold for frames without a face; used to blank the video
 
 
 @dataclass
@@ -52,13 +56,17 @@ def attention_bias(
     Query i may attend key j when 0 <= i − j < context_frames (causal) or
     |i − j| < context_frames (non-causal). The diagonal is always allowed.
     """
-    positions = torch.arange(n_frames, device=device)
-    distance = positions[:, None] - positions[None, :]  # i - j
-    allowed = distance.abs() < context_frames
-    if causal:
-        allowed &= distance >= 0
-    bias = -slopes.to(device)[:, None, None] * distance.abs()[None].float()
-    return bias.masked_fill(~allowed[None], float("-inf"))
+    frames = torch.arange(n_frames, device=device)
+    return attention_mask(frames, n_frames, context_frames, causal, slopes)
+
+
+@dataclass(frozen=True)
+class AttentionScope:
+    """What the inter-speaker attentions may see: ALiBi slopes within a context limit."""
+
+    slopes: Tensor
+    context_frames: int
+    causal: bool
 
 
 class Attention(nn.Module):
@@ -73,15 +81,20 @@ class Attention(nn.Module):
         self.v_proj = nn.Linear(dim, dim)
         self.out_proj = nn.Linear(dim, dim)
 
-    def forward(self, query: Tensor, key: Tensor, bias: Tensor) -> Tensor:
+    def forward(self, query: Tensor, key: Tensor, scope: AttentionScope) -> Tensor:
+        """Attend from ``query`` (B, T, D) to ``key`` (B, T, D), frame-aligned; streaming,
+        also to the cached keys and values of the last ``context_frames − 1`` frames."""
         b, t, d = query.shape
         q, k, v = (
             proj(x).view(b, x.shape[1], self.heads, d // self.heads).transpose(1, 2)
             for proj, x in ((self.q_proj, query), (self.k_proj, key), (self.v_proj, key))
         )
-        out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=bias.to(q.dtype), dropout_p=self.dropout if self.training else 0.0
-        )
+        dropout = self.dropout if self.training else 0.0
+        if scope.causal:
+            out = cached_attention(self, q, k, v, scope.context_frames, slopes=scope.slopes, dropout=dropout)
+        else:
+            bias = attention_bias(t, scope.slopes, scope.context_frames, False, q.device)
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype), dropout_p=dropout)
         return self.out_proj(out.transpose(1, 2).reshape(b, t, d))
 
 
@@ -100,14 +113,14 @@ class InterSpeakerLayer(nn.Module):
         )
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor, bias: Tensor) -> Tensor:
+    def forward(self, x: Tensor, scope: AttentionScope) -> Tensor:
         """x (B, 2, T, D): both speakers; each attends to itself, then to the other speaker."""
         b, s, t, d = x.shape
         flat = x.reshape(b * s, t, d)
         h = self.self_norm(flat)
-        flat = flat + self.drop(self.self_attn(h, h, bias))
+        flat = flat + self.drop(self.self_attn(h, h, scope))
         other = flat.view(b, s, t, d).flip(1).reshape(b * s, t, d)  # A <-> B
-        flat = flat + self.drop(self.cross_attn(self.cross_norm(flat), self.cross_norm(other), bias))
+        flat = flat + self.drop(self.cross_attn(self.cross_norm(flat), self.cross_norm(other), scope))
         flat = flat + self.drop(self.ffn(self.ffn_norm(flat)))
         return flat.view(b, s, t, d)
 
@@ -131,6 +144,8 @@ class MMVAP(nn.Module):
                 f"{type(backbone).__name__} is not causal; build it causal or set model.causal: false"
             )
         self.backbone = backbone
+        if self.config.causal:
+            set_context_frames(backbone, self.context_frames)
         dim = self.config.dim
         self.in_proj = nn.Identity() if backbone.dim == dim else nn.Linear(backbone.dim, dim)
         self.layers = nn.ModuleList(
@@ -162,7 +177,7 @@ class MMVAP(nn.Module):
         ``video`` silences the audio. No learnable weights: safe in loader workers.
         """
         if self.config.modality == "audio":
-            faces = torch.full_like(faces, MID_GREY)
+            faces = torch.full_like(faces, NO_FACE_GREY)
         elif self.config.modality == "video":
             audio = torch.zeros_like(audio)
         b, s = audio.shape[:2]
@@ -173,17 +188,24 @@ class MMVAP(nn.Module):
         """Logits from per-speaker features (each (B, 2, …), as :meth:`input_features` gives)."""
         first = next(iter(features.values()))
         b, s = first.shape[:2]
-        embeddings = self.backbone.encode(**{k: v.flatten(0, 1) for k, v in features.items()})
+        embeddings = encode_backbone(self.backbone, {k: v.flatten(0, 1) for k, v in features.items()})
         x = self.in_proj(embeddings).unflatten(0, (b, s))  # (B, 2, T, D)
-        bias = attention_bias(x.shape[2], self.slopes, self.context_frames, self.causal, x.device)
+        scope = AttentionScope(self.slopes, self.context_frames, self.causal)
         for layer in self.layers:
-            x = layer(x, bias)
+            x = layer(x, scope)
         x = self.out_norm(x)
         z = self.combine(torch.cat([x[:, 0], x[:, 1]], dim=-1))
         return ModelOutput(vap_logits=self.vap_head(z), va_logits=self.va_head(x).squeeze(-1).transpose(1, 2))
 
     def predict(self, audio: Tensor, faces: Tensor) -> ModelOutput:
-        """Forward pass from raw audio and faces."""
+        """Forward pass from raw audio (B, 2, 640·T) and faces (B, 2, T, 112, 112).
+
+        One pass over all T frames, however long (a training window or a whole session):
+        every attention and statistic is bounded by the same context limit, so a causal
+        model gives frame t the output that :class:`vapmodel.stream.StreamingPredictor`
+        gives it when fed the frames one at a time (inside an active stream state this
+        call is that incremental step).
+        """
         return self(self.input_features(audio, faces))
 
     def train(self, mode: bool = True) -> MMVAP:
@@ -222,8 +244,9 @@ def compute_losses(
 def configure_finetuning(model: MMVAP) -> MMVAP:
     """Apply the fine-tuning mode: LoRA on the backbone's targets, a frozen backbone, or all weights.
 
-    The layers MM-VAP adds (projection, inter-speaker attention, heads) stay trainable in
-    every mode; peft would otherwise freeze them (reference §8).
+    The layers MM-VAP adds (projection, inter-speaker attention, heads) and the backbone's
+    ``new_modules`` stay trainable in every mode; only pretrained weights freeze (peft
+    would otherwise freeze them too, ../shared/docs/reference.md §8).
     """
     mode = model.config.finetune
     if mode == "lora":
@@ -232,9 +255,13 @@ def configure_finetuning(model: MMVAP) -> MMVAP:
         apply_lora(model, r=model.config.lora_r, alpha=model.config.lora_alpha, report=False)
     else:
         model.backbone.requires_grad_(mode == "full")
+        for name in model.backbone.new_modules:  # layers added around pretrained parts train in every mode
+            model.backbone.get_submodule(name).requires_grad_(True)
     for name in model.head_modules():
         getattr(model, name).requires_grad_(True)
-    return model
+    # a frozen or LoRA backbone starts in eval mode: Lightning restores the modes modules
+    # had before validation instead of calling MMVAP.train, so the mode must be right from here
+    return model.train()
 
 
 def build_model(config: Config, backbone: Backbone | None = None) -> MMVAP:

@@ -1,13 +1,14 @@
 """The VAP objective: projection-window labels, their codec, next-speaker probabilities, losses.
 
-Spec: ``docs/objective-and-events.md`` (reference.md §1). Two speakers, channel 0 = A,
-channel 1 = B. The label of frame t encodes which of 4 future bins per speaker
+Spec: ``docs/objective-and-events.md`` (``../shared/docs/reference.md`` §1). Two
+speakers, channel 0 = A, channel 1 = B. The label of frame t encodes which of 4 future bins per speaker
 (0.2/0.4/0.6/0.8 s by default) are active over frames t+1 … t+horizon; the class index is
 ``sum bit[c][b] * 2**(4c + b)`` (A is the low nibble, bit 0 = A's nearest bin). Frame
 rate, bin durations and the activity threshold are parameters, so the same code serves
 50 Hz (Ekstedt's VAP) and 25 Hz (MM-VAP).
 
-Every function accepts numpy arrays or torch tensors and returns the same kind.
+Every function accepts numpy arrays or torch tensors and returns the same kind. The
+numpy building blocks (bins, dialog states) live in :mod:`vapdata.dialog`.
 """
 
 from __future__ import annotations
@@ -20,33 +21,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from vapdata.va import segments_to_va  # noqa: F401  (re-exported; numpy-only so builds need no torch)
+from vapdata.constants import FRAME_HZ
+from vapdata.dialog import DEFAULT_BIN_TIMES, N_DIALOG_STATES, bin_frames, dialog_state
 
 ArrayLike = np.ndarray | Tensor
 
-DEFAULT_FRAME_HZ = 50
-DEFAULT_BIN_TIMES = (0.2, 0.4, 0.6, 0.8)
 DEFAULT_THRESHOLD = 0.5
 N_SPEAKERS = 2
-# Dialog states of one frame (or of the nearest bins of a label): the reference numbering.
-STATE_ONLY_A, STATE_SILENCE, STATE_BOTH, STATE_ONLY_B = 0, 1, 2, 3
-N_DIALOG_STATES = 4
 PROB_EPS = 1e-5
-
-
-def bin_frames(bin_times: Sequence[float], frame_hz: float) -> list[int]:
-    """Bin durations in frames: truncated float32 products, as the reference computes them."""
-    products = np.asarray(bin_times, dtype=np.float32) * np.float32(frame_hz)
-    return [int(p) for p in products]
-
-
-def dialog_state(active_a: ArrayLike, active_b: ArrayLike) -> ArrayLike:
-    """Dialog state 0 only A, 1 silence, 2 both, 3 only B from two 0/1 activity arrays."""
-    a = _as_int64(active_a)
-    b = _as_int64(active_b)
-    # a + 2b gives 0 silence, 1 A, 2 B, 3 both; the table reorders to the reference numbering.
-    table = _like(np.array([STATE_SILENCE, STATE_ONLY_A, STATE_ONLY_B, STATE_BOTH]), a)
-    return table[a + 2 * b]
 
 
 class VAPCodec:
@@ -54,7 +36,7 @@ class VAPCodec:
 
     def __init__(
         self,
-        frame_hz: float = DEFAULT_FRAME_HZ,
+        frame_hz: float,
         bin_times: Sequence[float] = DEFAULT_BIN_TIMES,
         threshold: float = DEFAULT_THRESHOLD,
     ) -> None:
@@ -134,8 +116,8 @@ class VAPCodec:
     @cached_property
     def state_of_class(self) -> Tensor:
         """Dialog state (0 only A, 1 none, 2 both, 3 only B) of each class's nearest bins."""
-        nearest = self.class_bins[:, :, 0]
-        return dialog_state(nearest[:, 0], nearest[:, 1])
+        nearest = self.class_bins[:, :, 0].numpy()
+        return torch.from_numpy(dialog_state(nearest[:, 0], nearest[:, 1]))
 
     @cached_property
     def state_groups(self) -> Tensor:
@@ -154,7 +136,7 @@ class VAPCodec:
 
 def va_to_labels(
     va: ArrayLike,
-    frame_hz: float = DEFAULT_FRAME_HZ,
+    frame_hz: float,
     bin_times: Sequence[float] = DEFAULT_BIN_TIMES,
     threshold: float = DEFAULT_THRESHOLD,
 ) -> ArrayLike:
@@ -224,7 +206,7 @@ def _codec_for_classes(n_classes: int) -> VAPCodec:
     n_bins = int(round(np.log2(n_classes))) // N_SPEAKERS
     if 2 ** (N_SPEAKERS * n_bins) != n_classes:
         raise ValueError(f"{n_classes} classes is not 2**(2·n_bins)")
-    return _CODECS.setdefault(n_bins, VAPCodec(bin_times=DEFAULT_BIN_TIMES[:1] * n_bins))
+    return _CODECS.setdefault(n_bins, VAPCodec(FRAME_HZ, DEFAULT_BIN_TIMES[:1] * n_bins))
 
 
 _CODECS: dict[int, VAPCodec] = {}
@@ -253,9 +235,3 @@ def _to_torch(x: ArrayLike | int) -> tuple[Tensor, bool]:
     return torch.as_tensor(np.asarray(x)), True
 
 
-def _as_int64(x: ArrayLike) -> ArrayLike:
-    return x.astype(np.int64) if isinstance(x, np.ndarray) else x.to(torch.int64)
-
-
-def _like(table: np.ndarray, ref: ArrayLike) -> ArrayLike:
-    return table if isinstance(ref, np.ndarray) else torch.as_tensor(table, device=ref.device)

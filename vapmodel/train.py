@@ -1,14 +1,6 @@
-"""Training with Lightning: data selection, the LightningModule, run directories, resume.
+"""Training with Lightning: the run's data, the LightningModule, the trainer, resume.
 
-A run directory holds::
-
-    RUN/config.yaml          the resolved config (rebuilds the model without the original file)
-    RUN/run.json             shards, fold, selection, sessions, causal flag, tool versions
-    RUN/best.safetensors     weights with the lowest validation loss
-    RUN/last.safetensors     weights after the latest validation
-    RUN/checkpoints/*.ckpt   Lightning state (optimizer, schedule, loops) for --resume
-    RUN/train_done.json      written when training finished (epochs, steps, best validation loss)
-    RUN/logs/                CSV and TensorBoard logs (one version_N per start or resume)
+The run directory it writes is described in :mod:`vapmodel.runs`.
 
 DDP: run the same command under ``torchrun --nproc_per_node N``; every rank reads its
 own share of the shards and yields the same number of batches (see vapmodel.data).
@@ -16,25 +8,22 @@ own share of the shards and yields the same number of batches (see vapmodel.data
 
 from __future__ import annotations
 
-import json
 import os
-import platform
-import time
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
-import yaml
 from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint, TQDMProgressBar
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.strategies import DDPStrategy
-from safetensors.torch import load_model, save_model
 
-from vapdata.index import IndexEntry, read_index
-from vapdata.splits import load_splits, sessions_for
+from vapdata.events import EVENT_TYPES
+from vapdata.index import IndexEntry
 from vapmodel.backbones.base import Backbone
+from vapmodel.cache import run_cache, stream_inputs
 from vapmodel.config import Config
 from vapmodel.data import (
     WindowSpec,
@@ -42,45 +31,21 @@ from vapmodel.data import (
     count_windows,
     layout_from_build_config,
     make_loader,
+    session_layout,
 )
-from vapmodel.evaluate import EVENT_TYPES, collect_samples, metric_report, predict_sessions
+from vapmodel.evaluate import collect_samples, metric_report, session_outputs
 from vapmodel.model import MMVAP, build_model, compute_losses, count_parameters
-
-RUN_FILES = ("config.yaml", "run.json")
-DONE_FILE = "train_done.json"  # written when training finished (cv uses it to resume fold by fold)
-
-
-class SelectionError(ValueError):
-    """The split/fold/corpus/language selection is empty or the shards lack what it needs."""
-
-
-def select_sessions(
-    shards_dir: Path, split: str, fold: int, corpora: list[str] = (), languages: list[str] = ()
-) -> list[IndexEntry]:
-    """Index entries of ``split`` in ``fold`` of ``splits.json``, kept to the corpora and languages."""
-    ids = set(sessions_for(load_splits(shards_dir), split, fold))
-    entries = [
-        e for e in read_index(shards_dir)
-        if e.id in ids and (not corpora or e.corpus in corpora) and (not languages or e.language in languages)
-    ]
-    return sorted(entries, key=lambda e: e.id)
-
-
-def shard_urls(shards_dir: Path, entries: list[IndexEntry]) -> list[str]:
-    return [str(Path(shards_dir) / shard.name) for e in entries for shard in e.shards]
-
-
-def tool_versions() -> dict[str, str]:
-    """Versions of this toolkit and the libraries a checkpoint depends on."""
-    import lightning
-    import peft
-
-    from vapdata import __version__
-
-    return {
-        "mmvap": __version__, "torch": torch.__version__, "lightning": lightning.__version__,
-        "peft": peft.__version__, "python": platform.python_version(),
-    }
+from vapmodel.runs import (
+    DONE_FILE,
+    LAST_CHECKPOINT,
+    RunError,
+    SelectionError,
+    check_shards,
+    save_weights,
+    select_sessions,
+    write_json_file,
+    write_run_files,
+)
 
 
 @dataclass
@@ -95,6 +60,7 @@ class RunData:
     @classmethod
     def from_config(cls, shards_dir: Path, config: Config) -> RunData:
         d = config.data
+        check_shards(config, shards_dir)
         train = select_sessions(shards_dir, "train", d.fold, d.corpora, d.languages)
         val = select_sessions(shards_dir, "val", d.fold, d.corpora, d.languages)
         for name, entries in (("training", train), ("validation", val)):
@@ -107,7 +73,7 @@ class RunData:
         return cls(Path(shards_dir), spec, train, val)
 
     def n_train_windows(self) -> int:
-        return sum(count_windows(e.n_frames, self.spec) for e in self.train)
+        return sum(count_windows(e.n_frames, self.spec, session_layout(e, self.spec.layout)) for e in self.train)
 
 
 class VAPModule(L.LightningModule):
@@ -130,19 +96,19 @@ class VAPModule(L.LightningModule):
     def train_dataloader(self):
         d = self.config.data
         stream = WindowStream(
-            shard_urls(self.data.shards_dir, self.data.train), self.data.spec, d.batch_size,
-            features_fn=self.model.input_features, batches_per_rank=self.batches_per_rank(),
+            **self._windows_of(self.data.train), batch_size=d.batch_size, batches_per_rank=self.batches_per_rank(),
             seed=self.config.train.seed, swap_prob=d.swap_prob, shuffle_size=d.shuffle_buffer,
         )
         return make_loader(stream, d.num_workers, epoch_fn=lambda: max(self.current_epoch, self.start_epoch))
 
     def val_dataloader(self):
         d = self.config.data
-        stream = WindowStream(
-            shard_urls(self.data.shards_dir, self.data.val), self.data.spec, d.batch_size,
-            features_fn=self.model.input_features, split_ranks=False,
-        )
+        stream = WindowStream(**self._windows_of(self.data.val), batch_size=d.batch_size, split_ranks=False)
         return make_loader(stream, d.num_workers)
+
+    def _windows_of(self, entries: list[IndexEntry]) -> dict[str, Any]:
+        """Shards or feature cache, window spec and features of these sessions (vapmodel.cache)."""
+        return stream_inputs(self.model, self.config, self.data.shards_dir, entries, self.data.spec)
 
     # ----------------------------------------------------------------- steps
     def _losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -169,18 +135,17 @@ class VAPModule(L.LightningModule):
                 self.log(name, value, rank_zero_only=True)
 
     def event_scores(self) -> dict[str, float]:
-        """Weighted F1 and balanced accuracy per event type on the validation sessions (0.5)."""
-        spec = self.data.spec
-        outputs = predict_sessions(
-            self.model, self.data.shards_dir, self.data.val, spec.context_frames,
-            eval_step_frames(self.config), self.config.eval.batch_size, progress=False,
-        )
-        report = metric_report(collect_samples(outputs, spec.frame_hz))
+        """Per event type on the validation sessions at 0.5: weighted F1 and balanced accuracy
+        of every event, and F1 under the balanced protocol (scored as `vapmodel evaluate` does)."""
+        cache = run_cache(self.model, self.config, self.data.val)
+        outputs = session_outputs(self.model, self.config, self.data.shards_dir, self.data.val, cache, progress=False)
+        samples = collect_samples(outputs, self.data.spec.frame_hz, self.config.train.seed, self.config.eval.balance_seed)
+        report = metric_report(samples)
         scores = {}
         for name in EVENT_TYPES:
-            for metric in ("f1", "balanced_accuracy"):
-                value = report[name][metric]
-                scores[f"val/{name}_{metric}"] = float("nan") if value is None else float(value)
+            for key, value in (("f1", report[name]["f1"]), ("balanced_accuracy", report[name]["balanced_accuracy"]),
+                               ("balanced_f1", report[name]["balanced"]["f1"])):  # fmt: skip
+                scores[f"val/{name}_{key}"] = float("nan") if value is None else float(value)
         return scores
 
     # ----------------------------------------------------------------- optimisation
@@ -199,10 +164,6 @@ def linear_schedule(step: int, warmup: int, total: int) -> float:
     if step < warmup:
         return (step + 1) / warmup
     return max(0.0, (total - step) / max(1, total - warmup))
-
-
-def eval_step_frames(config: Config) -> int:
-    return max(1, int(round(config.eval.step_s * config.data.frame_hz)))
 
 
 class ExportWeights(L.Callback):
@@ -228,13 +189,6 @@ class ExportWeights(L.Callback):
         self.best = state["best"]
 
 
-def save_weights(model: MMVAP, path: Path) -> None:
-    """Weights as safetensors, written atomically."""
-    tmp = path.with_name(path.name + ".tmp")
-    save_model(model, str(tmp), metadata={"causal": str(model.causal)})
-    os.replace(tmp, path)
-
-
 def precision_for(setting: str) -> str:
     """Lightning precision: bf16 where the GPU has it, fp16 on older GPUs, fp32 on CPUs."""
     if setting != "auto":
@@ -245,19 +199,34 @@ def precision_for(setting: str) -> str:
 
 
 def device_settings() -> dict[str, Any]:
-    """Trainer devices/nodes/strategy; under torchrun the world comes from its environment."""
-    if "LOCAL_WORLD_SIZE" in os.environ and int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        local = int(os.environ["LOCAL_WORLD_SIZE"])
+    """Trainer devices/nodes/strategy; under torchrun or srun the world comes from its environment."""
+    world = launcher_world()
+    if world is not None:
+        local, nodes = world
         # backbones carry heads MM-VAP does not use (TalkNet's ASD heads): let DDP skip them
         strategy = DDPStrategy(find_unused_parameters=True)
-        return {"devices": local, "num_nodes": int(os.environ["WORLD_SIZE"]) // local, "strategy": strategy}
+        return {"devices": local, "num_nodes": nodes, "strategy": strategy}
     return {"devices": 1, "strategy": "auto"}
 
 
-def write_run_files(run_dir: Path, config: Config, data: RunData, model: MMVAP) -> None:
-    """config.yaml and run.json of a new run."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    info = {
+def launcher_world() -> tuple[int, int] | None:
+    """(processes per node, nodes) that torchrun or Slurm's srun started, None for one process.
+
+    Under srun Lightning's SLURM environment gives each process its rank and requires
+    devices and num_nodes to match the allocation (``SLURM_NTASKS_PER_NODE``, e.g. "8(x2)").
+    """
+    env = os.environ
+    if "LOCAL_WORLD_SIZE" in env and int(env.get("WORLD_SIZE", "1")) > 1:
+        local = int(env["LOCAL_WORLD_SIZE"])
+        return local, int(env["WORLD_SIZE"]) // local
+    if int(env.get("SLURM_NTASKS", "1")) > 1 and "SLURM_NTASKS_PER_NODE" in env:
+        return int(env["SLURM_NTASKS_PER_NODE"].split("(")[0]), int(env.get("SLURM_NNODES", "1"))
+    return None
+
+
+def run_info(config: Config, data: RunData, model: MMVAP) -> dict[str, Any]:
+    """What run.json records about a new run: shards, selection, sessions, model."""
+    return {
         "shards": str(data.shards_dir.resolve()),
         "fold": config.data.fold,
         "selection": {"corpora": config.data.corpora, "languages": config.data.languages},
@@ -265,17 +234,7 @@ def write_run_files(run_dir: Path, config: Config, data: RunData, model: MMVAP) 
         "train_windows": data.n_train_windows(),
         "causal": model.causal,
         "parameters": count_parameters(model),
-        "versions": tool_versions(),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    _atomic_text(run_dir / "config.yaml", yaml.safe_dump(config.to_dict(), sort_keys=False))
-    _atomic_text(run_dir / "run.json", json.dumps(info, indent=2) + "\n")
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def make_trainer(
@@ -317,38 +276,38 @@ def train(
     L.seed_everything(config.train.seed, workers=True, verbose=False)
     data = RunData.from_config(shards_dir, config)
     model = build_model(config, backbone)
-    ckpt = run_dir / "checkpoints" / "last.ckpt"
+    run_cache(model, config, [*data.train, *data.val])  # a feature cache that does not fit stops here
+    ckpt = run_dir / LAST_CHECKPOINT
     if resume and not ckpt.is_file():
-        raise FileNotFoundError(f"{ckpt} not found: nothing to resume in {run_dir}")
+        raise RunError(f"{ckpt} not found: nothing to resume in {run_dir}")
     if not resume and int(os.environ.get("RANK", "0")) == 0:
-        write_run_files(run_dir, config, data, model)
+        write_run_files(run_dir, config, run_info(config, data, model), shards_dir)
     trainer = make_trainer(run_dir, config, progress, callbacks, **trainer_overrides)
     module = VAPModule(config, model, data)
     if resume:
         module.start_epoch = epochs_done(ckpt)
-    trainer.fit(module, ckpt_path=str(ckpt) if resume else None)
+    # weights_only: a checkpoint planted in the run directory cannot run code on resume
+    trainer.fit(module, ckpt_path=str(ckpt) if resume else None, weights_only=True)
     if trainer.is_global_zero:
         done = {"epochs": trainer.current_epoch, "steps": trainer.global_step,
                 "best_val_loss": trainer.checkpoint_callback.best_model_score.item()
                 if trainer.checkpoint_callback.best_model_score is not None else None,
                 "stopped_early": trainer.current_epoch < config.train.epochs}  # fmt: skip
-        _atomic_text(run_dir / DONE_FILE, json.dumps(done, indent=2) + "\n")
+        write_json_file(run_dir / DONE_FILE, done)
     return run_dir
 
 
 def epochs_done(ckpt: Path) -> int:
-    """Training epochs a Lightning checkpoint has finished (the epoch a resume starts with)."""
-    state = torch.load(ckpt, map_location="cpu", weights_only=False)
-    return int(state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"])
+    """Training epochs a Lightning checkpoint has finished (the epoch a resume starts with).
 
-
-def load_run(run_dir: Path, weights: str = "best", backbone: Backbone | None = None) -> tuple[MMVAP, Config, dict]:
-    """Model (eval mode), config and run.json of a run directory; ``weights`` best or last."""
-    run_dir = Path(run_dir)
-    missing = [name for name in (*RUN_FILES, f"{weights}.safetensors") if not (run_dir / name).is_file()]
-    if missing:
-        raise FileNotFoundError(f"{run_dir} is not a finished run directory: missing {', '.join(missing)}")
-    config = Config.from_dict(yaml.safe_load((run_dir / "config.yaml").read_text()))
-    model = build_model(config, backbone)
-    load_model(model, str(run_dir / f"{weights}.safetensors"), strict=True)
-    return model.eval(), config, json.loads((run_dir / "run.json").read_text())
+    Read with ``weights_only=True``: tensors and plain containers only, never code.
+    """
+    try:
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+        return int(state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"])
+    except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, TypeError) as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise RunError(
+            f"{ckpt} is not a Lightning checkpoint of this toolkit ({first}); "
+            "delete it and start a new run instead of --resume"
+        ) from None

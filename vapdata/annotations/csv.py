@@ -4,7 +4,10 @@ NOVA exports label names, not ids, ``;``-separated, times in seconds:
 discrete/free ``start;stop;label;conf``, continuous ``start;score;conf``. The
 MultiMediate transcripts (``<role>.audio.transcript.annotation.csv``) are the same
 shape as a free export (``start;end;text;conf``, no header), and so is its
-``language.annotation.csv``. A header line, if present, is skipped.
+``language.annotation.csv`` (which may also hold just the language name, ``English``).
+A header line, if present, is skipped. Times are checked as every annotation reader
+checks them (:mod:`vapdata.annotations.validate`); a bad row raises
+:class:`AnnotationFormatError` naming the file and line.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from vapdata.annotations.nova import (
     format_number,
     parse_number,
 )
+from vapdata.annotations.validate import AnnotationFormatError, check_span, check_time
 from vapdata.fsutil import atomic_write_bytes, read_text
 
 TRANSCRIPT_SCHEME = "transcript"
@@ -53,7 +57,8 @@ def read_nova_csv(
             )
             conf = parse_number(fields[-1]) if len(fields) >= 4 else 1.0
         except (ValueError, IndexError):
-            raise ValueError(f"{path}:{number}: cannot read row {';'.join(fields)!r}") from None
+            raise _row_error(path, number, fields) from None
+        check_span(start, end, f"{path}:{number}")
         if kind is SchemeType.DISCRETE:
             label = items.setdefault(label, len(items))
         rows.append(Label(start, end, label, conf))
@@ -61,12 +66,22 @@ def read_nova_csv(
     return Annotation(name, kind, rows=rows, items=id_to_name)
 
 
-def _rows(path: Path) -> list[tuple[int, list[str]]]:
+def _row_error(path: Path, number: int, fields: list[str]) -> AnnotationFormatError:
+    return AnnotationFormatError(f"{path}:{number}: cannot read row {';'.join(fields)!r}")
+
+
+def _rows(path: Path, header: bool = True) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of the non-empty lines; with ``header``, a first line
+    without any number (``start;end;label;conf``) is dropped."""
     lines = [(n, line.split(";")) for n, line in enumerate(read_text(path).splitlines(), 1)]
     lines = [(n, f) for n, f in lines if any(x.strip() for x in f)]
-    if lines and not _is_number(lines[0][1][0]):
-        lines = lines[1:]  # header
+    if header and lines and _is_header(lines[0][1]):
+        lines = lines[1:]
     return lines
+
+
+def _is_header(fields: list[str]) -> bool:
+    return not any(_is_number(f) for f in fields)
 
 
 def _is_number(text: str) -> bool:
@@ -92,10 +107,15 @@ def _continuous(table: list[tuple[int, list[str]]], name: str, path: Path) -> An
                 Score(parse_number(fields[1]), parse_number(fields[2]) if len(fields) > 2 else 1.0)
             )
         except (ValueError, IndexError):
-            raise ValueError(f"{path}:{number}: cannot read row {';'.join(fields)!r}") from None
+            raise _row_error(path, number, fields) from None
+        check_time(starts[-1], f"{path}:{number}")
     if len(starts) < 2 or starts[1] <= starts[0]:
-        raise ValueError(f"{path}: cannot tell the sample rate from fewer than 2 rows")
+        raise AnnotationFormatError(
+            f"{path}: cannot tell the sample rate: the first two start times must increase"
+        )
     sr = round(1.0 / (starts[1] - starts[0]), 6)
+    if not sr > 0:
+        raise AnnotationFormatError(f"{path}: start times {starts[:2]} give no usable sample rate")
     return Annotation(name, SchemeType.CONTINUOUS, rows=rows, sr=sr)
 
 
@@ -125,8 +145,15 @@ def read_transcript(path: str | os.PathLike) -> Annotation:
 
 
 def read_label_csv(path: str | os.PathLike) -> str | None:
-    """The first non-empty label of a one-label ``*.annotation.csv`` (e.g. the language)."""
-    for _, fields in _rows(Path(path)):
+    """The first non-empty label of a one-label ``*.annotation.csv`` (e.g. the language).
+
+    A file of one line (``English``) is that label; otherwise a first line that is no
+    number is a header.
+    """
+    lines = _rows(Path(path), header=False)
+    if len(lines) > 1 and _is_header(lines[0][1]):
+        lines = lines[1:]
+    for _, fields in lines:
         labels = [f.strip() for f in fields if f.strip() and not _is_number(f)]
         if labels:
             return labels[0]

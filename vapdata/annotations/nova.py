@@ -1,6 +1,6 @@
 """NOVA annotations: the ``.annotation`` XML header plus its ``.annotation~`` data file.
 
-Own implementation from the format description in docs/reference.md §9 (the official
+Own implementation from the format description in ../shared/docs/reference.md §9 (the official
 readers are GPL or unmaintained). Supported: DISCRETE, FREE and CONTINUOUS schemes, the
 ASCII and BINARY data encodings, GARBAGE labels (id -1), NaN scores, text written in
 UTF-8 or Windows ANSI (cp1252), and the binary FREE length defect of NOVA's writer (it
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import struct
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
@@ -24,6 +25,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from vapdata.annotations.validate import (
+    MAX_PLAUSIBLE_TIME_S,
+    AnnotationFormatError,
+    check_span,
+)
 from vapdata.fsutil import atomic_write_many, decode_text
 
 GARBAGE = -1  # NOVA's id for "garbage" segments in discrete schemes
@@ -35,10 +41,11 @@ _DISCRETE_BINARY = np.dtype([("from", "<f8"), ("to", "<f8"), ("id", "<i4"), ("co
 _CONTINUOUS_BINARY = np.dtype([("score", "<f4"), ("conf", "<f4")])
 _FREE_HEADER = struct.Struct("<ddI")
 _FLOAT32 = struct.Struct("<f")
-_MAX_PLAUSIBLE_TIME_S = 1e7  # ~116 days: anything larger is a misread, not a time
+_NAN_SPELLING = re.compile(r"[+-]?(?:nan\(\w*\)|1\.#(?:qnan|snan|ind)0*)", re.IGNORECASE)
+_INF_SPELLING = re.compile(r"[+-]?(?:1\.#inf0*|∞)", re.IGNORECASE)
 
 
-class NovaFormatError(ValueError):
+class NovaFormatError(AnnotationFormatError):
     """A NOVA file that cannot be read; the message names the file and the problem."""
 
 
@@ -170,9 +177,7 @@ def read_annotation(path: str | os.PathLike) -> Annotation:
     if path.name.endswith(DATA_SUFFIX):
         path = path.with_name(path.name[: -len(DATA_SUFFIX)])
     header = _read_header(path)
-    data_file = data_path(path)
-    if not data_file.is_file():
-        raise NovaFormatError(f"{path}: data file {data_file.name} is missing")
+    data_file = _existing_data_file(path)
     data = data_file.read_bytes()
     annotation = header["annotation"]
     if header["binary"]:
@@ -185,6 +190,24 @@ def read_annotation(path: str | os.PathLike) -> Annotation:
             f"{path.name}: header says {size} rows, data file has {len(annotation.rows)}"
         )
     return annotation
+
+
+def read_annotation_header(path: str | os.PathLike) -> Annotation:
+    """The scheme of a NOVA ``.annotation`` without its rows; checks that the data file exists.
+
+    Cheap (the XML only), so ``scan`` can check every annotation of a corpus.
+    """
+    path = Path(path)
+    annotation = _read_header(path)["annotation"]
+    _existing_data_file(path)
+    return annotation
+
+
+def _existing_data_file(path: Path) -> Path:
+    data_file = data_path(path)
+    if not data_file.is_file():
+        raise NovaFormatError(f"{path}: data file {data_file.name} is missing")
+    return data_file
 
 
 def _read_header(path: Path) -> dict:
@@ -204,6 +227,7 @@ def _read_header(path: Path) -> dict:
     if ftype not in ("ASCII", "BINARY"):
         raise NovaFormatError(f"{path}: unknown ftype {ftype!r} (expected ASCII or BINARY)")
     size_text = info.get("size") if info is not None else None
+    number = _HeaderNumbers(path)
     meta_el = root.find("meta")
     meta = dict(meta_el.attrib) if meta_el is not None else {}
     file_scheme, file_role, file_annotator = parse_annotation_filename(path)
@@ -211,40 +235,62 @@ def _read_header(path: Path) -> dict:
         kind = SchemeType(scheme.get("type", "").upper())
     except ValueError:
         raise NovaFormatError(f"{path}: unknown scheme type {scheme.get('type')!r}") from None
-    items = {int(item.get("id")): item.get("name", "") for item in scheme.findall("item")}
-    sr = _optional_float(scheme.get("sr")) if kind is SchemeType.CONTINUOUS else None
-    if kind is SchemeType.CONTINUOUS and not (sr and sr > 0):
-        raise NovaFormatError(f"{path}: continuous scheme without a positive sr attribute")
+    items = {
+        int(number.read(item.get("id"), "item id", integer=True)): item.get("name", "")
+        for item in scheme.findall("item")
+    }
+    sr = number.optional(scheme.get("sr"), "sr") if kind is SchemeType.CONTINUOUS else None
+    if kind is SchemeType.CONTINUOUS and not (sr and 0 < sr < math.inf):
+        raise NovaFormatError(f"{path}: continuous scheme without a positive, finite sr attribute")
     annotation = Annotation(
         scheme=scheme.get("name") or file_scheme,
         type=kind,
         items=items,
         sr=sr,
-        min_score=_optional_float(scheme.get("min")),
-        max_score=_optional_float(scheme.get("max")),
+        min_score=number.optional(scheme.get("min"), "min"),
+        max_score=number.optional(scheme.get("max"), "max"),
         role=meta.pop("role", None) or file_role,
         annotator=meta.pop("annotator", None) or file_annotator,
         meta=meta,
     )
-    size = int(float(size_text)) if size_text not in (None, "") else None
+    size = number.optional(size_text, "info size", integer=True)
+    size = None if size is None else int(size)
     return {"annotation": annotation, "binary": ftype == "BINARY", "size": size}
 
 
-def _optional_float(text: str | None) -> float | None:
-    return None if text in (None, "") else float(text)
+class _HeaderNumbers:
+    """Reads numeric header attributes, failing with the file and attribute named."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def read(self, text: str | None, what: str, integer: bool = False) -> float:
+        try:
+            value = float(text)
+        except (TypeError, ValueError):
+            raise NovaFormatError(f"{self.path}: {what} {text!r} is not a number") from None
+        if integer and not (math.isfinite(value) and value.is_integer() and abs(value) < 2**31):
+            raise NovaFormatError(f"{self.path}: {what} {text!r} is not a 32-bit integer")
+        return value
+
+    def optional(self, text: str | None, what: str, integer: bool = False) -> float | None:
+        return None if text in (None, "") else self.read(text, what, integer)
 
 
 def parse_number(text: str) -> float:
-    """Parse a number as NOVA/.NET/C++ write it, NaN spellings included."""
+    """Parse a number as NOVA/.NET/C++ write it: NaN/inf spellings and a decimal comma.
+
+    Only whole spellings count (``-nan(ind)``, ``1.#QNAN``, ``1.#INF``, ``∞``): text that
+    merely contains "nan" (``banana``) is not a number and raises ValueError.
+    """
     text = text.strip()
     try:
         return float(text)
     except ValueError:
-        lowered = text.lower()
-        if "nan" in lowered:
+        if _NAN_SPELLING.fullmatch(text):
             return math.nan
-        if "inf" in lowered or lowered in ("∞", "-∞"):
-            return -math.inf if lowered.startswith("-") else math.inf
+        if _INF_SPELLING.fullmatch(text):
+            return -math.inf if text.startswith("-") else math.inf
         return float(text.replace(",", "."))  # decimal comma from some locales
 
 
@@ -255,9 +301,12 @@ def _parse_ascii(text: str, kind: SchemeType, source: Path) -> list:
             continue
         fields = line.rstrip("\r\n").split(";")
         try:
-            rows.append(_ascii_row(fields, kind))
-        except (ValueError, IndexError):
+            row = _ascii_row(fields, kind)
+        except (ValueError, IndexError, OverflowError):
             raise NovaFormatError(f"{source}:{number}: cannot read row {line!r}") from None
+        if isinstance(row, Label):
+            check_span(row.start, row.end, f"{source}:{number}", NovaFormatError)
+        rows.append(row)
     return rows
 
 
@@ -292,10 +341,15 @@ def _parse_binary(data: bytes, annotation: Annotation, size: int | None, source:
         )
     table = np.frombuffer(data, dtype=dtype)
     if kind is SchemeType.DISCRETE:
-        return [
-            Label(float(r["from"]), float(r["to"]), int(r["id"]), float(r["conf"])) for r in table
-        ]
+        return [_discrete_binary_row(r, i * dtype.itemsize, source) for i, r in enumerate(table)]
     return [Score(float(r["score"]), float(r["conf"])) for r in table]
+
+
+def _discrete_binary_row(record: np.void, offset: int, source: Path) -> Label:
+    """One binary DISCRETE row as a Label; bad times name the row's byte offset."""
+    start, end = float(record["from"]), float(record["to"])
+    check_span(start, end, f"{source}: byte {offset}", NovaFormatError)
+    return Label(start, end, int(record["id"]), float(record["conf"]))
 
 
 class _Desync(Exception):
@@ -333,7 +387,7 @@ def _free_rows(data: bytes, length_is_chars: bool) -> list[Label]:
         if offset + _FREE_HEADER.size > len(data):
             raise _Desync(offset, "file ends inside a row header")
         start, end, length = _FREE_HEADER.unpack_from(data, offset)
-        if not (0.0 <= start <= end <= _MAX_PLAUSIBLE_TIME_S):
+        if not (0.0 <= start <= end <= MAX_PLAUSIBLE_TIME_S):
             raise _Desync(offset, f"implausible times {start!r}..{end!r}")
         offset += _FREE_HEADER.size
         label, offset = _free_label(data, offset, length, length_is_chars)

@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 from typing import NamedTuple
 
+from vapdata.annotations.validate import AnnotationFormatError, check_span
 from vapdata.fsutil import atomic_write_bytes, read_text
 
 SPEECH, SILENCE = "speech", "silence"
@@ -24,7 +25,7 @@ class VadRow(NamedTuple):
 
 
 def read_vad_txt(path: str | os.PathLike) -> list[VadRow]:
-    """All rows of a ``vad_*.txt`` file, in file order."""
+    """All rows of a ``vad_*.txt`` file, in file order; a bad row raises AnnotationFormatError."""
     rows = []
     for number, line in enumerate(read_text(path).splitlines(), start=1):
         parts = line.split()
@@ -33,9 +34,10 @@ def read_vad_txt(path: str | os.PathLike) -> list[VadRow]:
         try:
             name, start, end = parts[0], float(parts[1]), float(parts[2])
         except (IndexError, ValueError):
-            raise ValueError(
+            raise AnnotationFormatError(
                 f"{path}:{number}: expected '<name> <start> <end> [speech]', got {line!r}"
             ) from None
+        check_span(start, end, f"{path}:{number}")
         label = parts[3].strip("[]").lower() if len(parts) > 3 else SPEECH
         rows.append(VadRow(name, start, end, label))
     return rows

@@ -11,9 +11,12 @@ from vapdata.cliutil import (
     comma_list,
     existing_dir,
     existing_file,
+    non_negative_int,
     positive_float,
     positive_int,
 )
+
+EXIT_STOPPED = 3  # the build stopped before the end (disk full); 1: sessions failed; 2: usage
 
 
 def part_spec(text: str) -> tuple[int, int]:
@@ -37,6 +40,9 @@ def key_value(text: str) -> tuple[str, str]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vapdata.corpora import CORPORA
+    from vapdata.faces.crop import CROP_PRESETS, DEFAULT_CROP
+    from vapdata.faces.detectors import DETECTORS
+    from vapdata.va import SOURCES
 
     parser.add_argument("corpus", choices=CORPORA, help="which corpus the folder holds")
     parser.add_argument("--root", type=existing_dir, required=True, help="corpus folder")
@@ -49,6 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="build only every N-th session starting at the I-th (cluster array "
                         "jobs); merge the partial indexes with `vapdata index`")
     parser.add_argument("--force", action="store_true", help="rebuild sessions that are up to date")
+    parser.add_argument("--wait", action="store_true",
+                        help="wait for another build of --out to end instead of failing")
     parser.add_argument("--sessions", type=comma_list, default=None, metavar="ID,...",
                         help="build only these session ids (e.g. noxi/001,noxi/002)")
     group = parser.add_argument_group("layout")
@@ -58,14 +66,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--stride-s", type=positive_float, default=0.5, help="window stride")
     group.add_argument("--shard-mb", type=positive_float, default=256.0, help="target shard size")
     group = parser.add_argument_group("faces")
-    group.add_argument("--detector", default="haar", help="face detector: haar, mediapipe, yunet")
+    group.add_argument("--detector", choices=list(DETECTORS), default="haar", help="face detector")
     group.add_argument("--detector-option", type=key_value, action="append", default=[],
                        metavar="KEY=VALUE", help="detector option, e.g. model=/path/yunet.onnx")
+    group.add_argument("--crop", choices=list(CROP_PRESETS), default=DEFAULT_CROP,
+                       help="face crop framing: TalkNet's (calibrated per detector), the detector "
+                       "box, or the whole head (docs/build.md)")
+    group.add_argument("--face-lookahead", type=non_negative_int, default=0, metavar="N",
+                       help="frames of later video a frame's face crop may use; 0 = causal, "
+                       "18 = the former offline pipeline")
     group.add_argument("--face-crf", type=int, default=20, help="H.264 quality of the face crops")
     group.add_argument("--face-preset", default="medium", help="x264 preset of the face crops")
     group = parser.add_argument_group("voice activity and alignment")
-    group.add_argument("--va-source", default="auto",
-                       help="auto, nova, transcript, vadtxt or vad (see docs/build.md)")
+    group.add_argument("--va-source", choices=["auto", *SOURCES], default="auto",
+                       help="where VA comes from (see docs/build.md)")
     group.add_argument("--va-scheme", default=None, help="NOVA scheme to take VA from")
     group.add_argument("--va-annotator", default=None, help="NOVA annotator to take VA from")
     group.add_argument("--av-shift", action="store_true",
@@ -84,6 +98,8 @@ def config_from_args(args: argparse.Namespace):
         shard_bytes=int(args.shard_mb * 1024 * 1024),
         detector=args.detector,
         detector_options=dict(args.detector_option),
+        crop=args.crop,
+        face_lookahead=args.face_lookahead,
         face_crf=args.face_crf,
         face_preset=args.face_preset,
         va_source=args.va_source,
@@ -91,22 +107,25 @@ def config_from_args(args: argparse.Namespace):
         va_annotator=args.va_annotator,
         av_shift=args.av_shift,
     )
+    from vapdata.shards import LayoutError
+
     try:
         config.layout  # noqa: B018 - validates chunk/window/stride
-    except ValueError as error:
+    except LayoutError as error:
         raise CommandError(f"--chunk-s/--window-s/--stride-s: {error}") from None
     return config
 
 
 def run(args: argparse.Namespace) -> int:
     from vapdata.build import build_corpus
+    from vapdata.build.lock import BuildLockedError
     from vapdata.corpora import discover
     from vapdata.corpora.manifest import ManifestError
 
     config = config_from_args(args)
     try:
         sessions = discover(args.corpus, args.root, args.manifest)
-    except (ManifestError, ValueError) as error:
+    except ManifestError as error:
         raise CommandError(str(error)) from None
     if args.sessions:
         unknown = sorted(set(args.sessions) - {s.id for s in sessions})
@@ -118,14 +137,22 @@ def run(args: argparse.Namespace) -> int:
     provenance = {
         "command": " ".join(["vapdata", *sys.argv[1:]]) if sys.argv else "vapdata build",
         "corpus": args.corpus,
-        "root": str(args.root),
+        "root": str(args.root.resolve()),
+        "manifest": str(args.manifest.resolve()) if args.manifest else None,
         "python": platform.python_version(),
     }
-    outcome = build_corpus(
-        sessions, args.out, config, jobs=args.jobs, part=args.part, force=args.force,
-        progress=not args.no_progress, provenance=provenance,
-    )
+    try:
+        outcome = build_corpus(
+            sessions, args.out, config, jobs=args.jobs, part=args.part, force=args.force,
+            progress=not args.no_progress, provenance=provenance, wait=args.wait,
+        )
+    except BuildLockedError as error:
+        raise CommandError(str(error)) from None
     print(summary_text(outcome))
+    if outcome.stop_reason:
+        print(f"vapdata build: error: build stopped: {outcome.stop_reason}; free space and run "
+              "the same command again to finish", file=sys.stderr)
+        return EXIT_STOPPED
     return 0 if outcome.ok else 1
 
 
@@ -134,6 +161,7 @@ def summary_text(outcome) -> str:
     lines = [
         f"built {outcome.count('ok')}, up to date {outcome.count('skipped')}, "
         f"unusable {outcome.count('unusable')}, failed {outcome.count('failed')}"
+        + (f", not built {outcome.count('not built')}" if outcome.count("not built") else "")
     ]
     for record in outcome.records:
         if record["status"] in ("failed", "unusable"):

@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import platform
 from pathlib import Path
 
 from vapdata.cliutil import CommandError, non_negative_int, positive_float, positive_int
 from vapdata.commands.synth import check_out_dir
+from vapdata.constants import INDEX_NAME, SPLITS_NAME
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,7 +69,7 @@ def build(args: argparse.Namespace, corpus: Path, shards: Path) -> bool:
     from vapdata.commands.build import summary_text
     from vapdata.corpora import discover
 
-    provenance = {"command": "vapdata demo", "corpus": "noxi", "root": str(corpus),
+    provenance = {"command": "vapdata demo", "corpus": "noxi", "root": str(corpus.resolve()),
                   "python": platform.python_version()}  # fmt: skip
     outcome = build_corpus(
         discover("noxi", corpus), shards, BuildConfig(), jobs=args.jobs,
@@ -77,7 +81,6 @@ def build(args: argparse.Namespace, corpus: Path, shards: Path) -> bool:
 
 def splits(args: argparse.Namespace, shards: Path) -> Path:
     from vapdata.splits import (
-        SPLITS_NAME,
         SplitError,
         file_provenance,
         make_splits,
@@ -88,12 +91,12 @@ def splits(args: argparse.Namespace, shards: Path) -> Path:
 
     try:
         sessions = sessions_from_index(shards)
-        made = make_splits(sessions, 1, args.seed, file_provenance("index", shards / "index.jsonl"))
+        made = make_splits(sessions, 1, args.seed, file_provenance("index", shards / INDEX_NAME))
     except SplitError as error:
         raise CommandError(f"splits: {error}") from None
     path = write_splits(shards / SPLITS_NAME, made)
     for warning in made["warnings"]:
-        print(f"warning: {warning}")
+        log.warning("%s", warning)
     print(split_table(made))
     print(f"splits: {path}")
     return path
@@ -101,9 +104,14 @@ def splits(args: argparse.Namespace, shards: Path) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from vapdata.splits import MIN_SESSIONS
+    from vapdata.synth import SynthError, check_request
 
     if args.sessions < MIN_SESSIONS:
         raise CommandError(f"--sessions {args.sessions}: splits need at least {MIN_SESSIONS}")
+    try:
+        check_request(args.sessions, args.minutes, "A")
+    except SynthError as error:
+        raise CommandError(f"--sessions/--minutes: {error}") from None
     check_out_dir(args.out, args.overwrite)
     corpus, shards = args.out / "corpus", args.out / "shards"
     _step(1, "vapdata synth: a synthetic NoXi-layout corpus")

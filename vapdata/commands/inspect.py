@@ -8,18 +8,17 @@ sheet of both speakers' face crops over their VA tracks.
 from __future__ import annotations
 
 import argparse
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
+from vapdata.align import describe_offsets
 from vapdata.cliutil import CommandError, existing_dir, positive_float, positive_int
-
-FRAME_HZ = 25
+from vapdata.constants import FRAME_HZ, INDEX_NAME, SPEAKER_KEYS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("shards", type=existing_dir, help="shard directory with index.jsonl")
+    parser.add_argument("shards", type=existing_dir, help=f"shard directory with {INDEX_NAME}")
     parser.add_argument("--session", default=None, help="only this session (and the picture's)")
     parser.add_argument("--png", default=None, metavar="FILE", help="write a contact sheet")
     parser.add_argument("--start", type=float, default=0.0, help="picture start (session seconds)")
@@ -27,34 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--faces", type=positive_int, default=10, help="face crops per speaker")
 
 
-def session_va(entry) -> np.ndarray:
-    """(n_frames, 2) VA of a session from its index segments (the objective's conversion)."""
-    from vapdata.va import segments_to_va
-
-    va = segments_to_va([entry.va_segments["a"], entry.va_segments["b"]], entry.duration_s, FRAME_HZ)
-    return va[: entry.n_frames]
-
-
-def language_summary(entries) -> dict[str, dict]:
-    """Per language: sessions, hours, face coverage, VA shares and event counts."""
-    from vapmodel.events import session_stats
-
-    table: dict[str, dict] = defaultdict(lambda: {"sessions": 0, "hours": 0.0, "coverage": [],
-                                                  "speech": [], "overlap": 0.0, "events": {}})
-    for entry in entries:
-        row = table[entry.language or "unknown"]
-        stats = session_stats(session_va(entry), FRAME_HZ)
-        row["sessions"] += 1
-        row["hours"] += entry.hours
-        row["coverage"] += list(entry.face_coverage)
-        row["speech"].append(np.array(stats["speaking_time_s"]) / max(stats["duration_s"], 1e-9))
-        row["overlap"] += stats["state_time_s"]["both"]
-        for name, count in stats["event_counts"].items():
-            row["events"][name] = row["events"].get(name, 0) + count
-    return dict(sorted(table.items()))
-
-
 def format_summary(entries) -> str:
+    from vapdata.index import language_summary
+
     lines = [f"{len(entries)} sessions, {sum(e.hours for e in entries):.2f} h, "
              f"{sum(e.n_samples for e in entries)} samples, "
              f"{sum(len(e.shards) for e in entries)} shards, "
@@ -71,26 +45,10 @@ def format_summary(entries) -> str:
             f"  events: {events}",
         ]
     for entry in entries:
-        offsets = entry.extra.get("av_offsets_s")
+        offsets = describe_offsets(entry.extra.get("av_offsets"), SPEAKER_KEYS)
         lines.append(f"  {entry.id}: {entry.duration_s / 60:.1f} min, VA {entry.va_source}, "
-                     f"faces {', '.join(f'{c:.0%}' for c in entry.face_coverage)}, "
-                     f"A/V offsets {offsets} s")
+                     f"faces {', '.join(f'{c:.0%}' for c in entry.face_coverage)}, {offsets}")
     return "\n".join(lines)
-
-
-def chunk_at(shards_dir: Path, entry, start_s: float):
-    """The decoded chunk that starts at or before ``start_s`` and covers the most after it."""
-    from vapdata.shards import decode_sample, iter_shard_samples
-
-    best = None
-    for shard in entry.shards:
-        for sample in iter_shard_samples(shards_dir / shard.name):
-            chunk = decode_sample(sample)
-            if chunk.meta["start_s"] <= start_s or best is None:
-                best = chunk
-            else:
-                return best
-    return best
 
 
 def draw_contact_sheet(chunk, path: str, start_s: float, seconds: float, n_faces: int) -> None:
@@ -130,7 +88,10 @@ def draw_contact_sheet(chunk, path: str, start_s: float, seconds: float, n_faces
 
 def run(args: argparse.Namespace) -> int:
     from vapdata.index import SessionIndexError, read_index
+    from vapdata.shards import ShardFormatError, chunk_at
 
+    if args.png and not Path(args.png).resolve().parent.is_dir():
+        raise CommandError(f"--png {args.png}: folder {Path(args.png).parent} does not exist; create it first")
     try:
         entries = read_index(args.shards)
     except (FileNotFoundError, SessionIndexError) as error:
@@ -138,12 +99,15 @@ def run(args: argparse.Namespace) -> int:
     if args.session:
         entries = [e for e in entries if e.id == args.session]
         if not entries:
-            raise CommandError(f"--session {args.session!r} is not in {args.shards}/index.jsonl")
+            raise CommandError(f"--session {args.session!r} is not in {args.shards}/{INDEX_NAME}")
     if not entries:
-        raise CommandError(f"{args.shards}/index.jsonl lists no sessions: build some first")
+        raise CommandError(f"{args.shards}/{INDEX_NAME} lists no sessions: build some first")
     print(format_summary(entries))
     if args.png:
-        chunk = chunk_at(Path(args.shards), entries[0], args.start)
+        try:
+            chunk = chunk_at(args.shards, [s.name for s in entries[0].shards], args.start)
+        except ShardFormatError as error:
+            raise CommandError(str(error)) from None
         draw_contact_sheet(chunk, args.png, args.start, args.seconds, args.faces)
         print(f"contact sheet of {entries[0].id} written to {args.png}")
     return 0

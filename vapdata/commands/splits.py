@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 from vapdata.cliutil import CommandError, existing_file, non_negative_int, positive_int
+from vapdata.constants import INDEX_NAME, SPLITS_NAME
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,7 +39,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vapdata.splits import (
-        SPLITS_NAME,
         SplitError,
         file_provenance,
         make_splits,
@@ -52,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
             default_dir = args.shards if args.shards.is_dir() else args.scan.parent
         else:
             sessions = sessions_from_index(args.shards)
-            source = file_provenance("index", args.shards / "index.jsonl")
+            source = file_provenance("index", args.shards / INDEX_NAME)
             default_dir = args.shards
         splits = make_splits(sessions, args.folds, args.seed, source)
     except (SplitError, FileNotFoundError) as error:
@@ -60,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or default_dir / SPLITS_NAME
     write_splits(out, splits)
     for warning in splits["warnings"]:
-        print(f"warning: {warning}")
+        log.warning("%s", warning)
     print(split_table(splits))
     print(f"{len(sessions)} sessions, {args.folds} fold(s), seed {args.seed}: written to {out}")
     return 0

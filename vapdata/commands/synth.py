@@ -39,16 +39,17 @@ def check_out_dir(out: Path, overwrite: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapdata.synth import MANIFEST_FILE, synthesize_corpus
+    from vapdata.synth import MANIFEST_FILE, SynthError, check_request, synthesize_corpus
 
-    check_out_dir(args.out, args.overwrite)
     try:
-        folders = synthesize_corpus(
-            args.out, sessions=args.sessions, minutes=args.minutes, layout=args.layout,
-            seed=args.seed, drop_file=not args.complete,
-        )  # fmt: skip
-    except ValueError as error:
-        raise CommandError(str(error)) from None
+        check_request(args.sessions, args.minutes, args.layout)
+    except SynthError as error:
+        raise CommandError(f"--sessions/--minutes/--layout: {error}") from None
+    check_out_dir(args.out, args.overwrite)
+    folders = synthesize_corpus(
+        args.out, sessions=args.sessions, minutes=args.minutes, layout=args.layout,
+        seed=args.seed, drop_file=not args.complete,
+    )  # fmt: skip
     print(f"wrote {len(folders)} synthetic sessions (layout {args.layout}) to {args.out}:")
     for folder in folders:
         print(f"  {folder.relative_to(args.out)}")

@@ -79,14 +79,10 @@ def read_language_table(path: str | os.PathLike) -> dict[str, str | None]:
     """Session number -> raw language text from a metadata sheet (xlsx or CSV).
 
     The first sheet having both a ``session_id`` and a ``language`` column (any case)
-    is used. Raises ValueError when no sheet has them.
+    is used. Raises ValueError when no sheet has them or the file is no spreadsheet.
     """
     path = Path(path)
-    if path.suffix.lower() == ".csv":
-        sheets = {"csv": pd.read_csv(path, sep=None, engine="python", dtype=str)}
-    else:
-        sheets = pd.read_excel(path, sheet_name=None, dtype=object)
-    for frame in sheets.values():
+    for frame in _sheets(path).values():
         columns = {str(c).strip().lower().replace(" ", "_"): c for c in frame.columns}
         if "session_id" in columns and "language" in columns:
             table = {}
@@ -96,6 +92,18 @@ def read_language_table(path: str | os.PathLike) -> dict[str, str | None]:
                     table[key] = None if pd.isna(lang) else str(lang).strip()
             return table
     raise ValueError(f"{path}: no sheet with 'session_id' and 'Language' columns")
+
+
+def _sheets(path: Path) -> dict[str, pd.DataFrame]:
+    """Every sheet of an xlsx/xls (one for a CSV); ValueError naming the file if unreadable."""
+    try:
+        if path.suffix.lower() == ".csv":
+            return {"csv": pd.read_csv(path, sep=None, engine="python", dtype=str)}
+        return pd.read_excel(path, sheet_name=None, dtype=object)
+    except Exception as error:  # noqa: BLE001 - pandas' engines raise many kinds on bad files
+        raise ValueError(
+            f"{path}: not a readable spreadsheet ({type(error).__name__}: {error})"
+        ) from None
 
 
 def load_language_tables(root: str | os.PathLike) -> tuple[dict[str, str | None], list[str]]:

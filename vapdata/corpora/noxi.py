@@ -98,9 +98,19 @@ def discover_noxi(root: str | os.PathLike, corpus: str = "noxi") -> list[Session
 
 
 def _session_folders(root: Path) -> list[_Found]:
+    """Session folders below ``root``; ``root`` itself only when none lie below it.
+
+    A root whose own name looks like a session (``/data/data_1``, ``noxi_2``: layout C's
+    ``Site_k``) is a session only if no session folder lies inside it.
+    """
+    found = _folders_below(root)
     itself = _recognise(root.resolve())
-    if itself is not None:  # --root points at one session folder
+    if not found and itself is not None:  # --root points at one session folder
         return [itself]
+    return found
+
+
+def _folders_below(root: Path) -> list[_Found]:
     found: list[_Found] = []
     for folder, dirs, _ in os.walk(root):
         here = Path(folder)

@@ -1,9 +1,10 @@
 """Inventory of a corpus folder: what `vapdata scan` prints and writes.
 
 For every session found: language, layout, which streams and annotations exist, which
-VA sources are usable, what is missing, and why it cannot be built (if so). Missing
-sessions and files are normal and reported, never raised. The JSON form is what
-`vapdata splits --scan FILE` reads.
+VA sources are usable, what is missing, and why it cannot be built (if so). Files are
+probed (:mod:`vapdata.corpora.probe`), so an unreadable file makes a session unusable
+here, not only at build time. Missing sessions and files are normal and reported, never
+raised. The JSON form is what `vapdata splits --scan FILE` reads.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ from vapdata import __version__
 from vapdata.corpora import discover
 from vapdata.corpora.checks import missing_files
 from vapdata.corpora.noxi import NOXI_SITES, NOXIJ_RANGE
+from vapdata.corpora.probe import check_session_files
 from vapdata.session import Session
-from vapdata.va import available_sources, session_duration
+from vapdata.va import available_sources
 
 SCAN_FORMAT_VERSION = 1
 UNKNOWN_LANGUAGE = "unknown"
@@ -100,22 +102,12 @@ def _streams(session: Session) -> dict[str, dict]:
     return out
 
 
-def _duration(session: Session, notes: list[str]) -> float | None:
-    try:
-        duration = session_duration(session)
-    except RuntimeError as error:  # soundfile raises LibsndfileError (a RuntimeError)
-        notes.append(f"audio unreadable: {error}")
-        return None
-    return None if duration is None else round(duration, 3)
-
-
 def report_session(session: Session, scheme: str | None = None) -> SessionReport:
-    """The inventory row of one Session (reads audio headers, not samples)."""
-    notes = list(session.notes)
-    problems = list(session.problems)
-    duration = _duration(session, notes)
-    if duration is None and not problems and session.has_media:
-        problems.append("audio cannot be read")
+    """The inventory row of one Session (media headers and VA files, not media samples)."""
+    checks = check_session_files(session, scheme)
+    notes = list(session.notes) + checks.notes
+    problems = list(session.problems) + checks.problems
+    duration = None if checks.duration_s is None else round(checks.duration_s, 3)
     sources = available_sources(session, scheme)
     if not sources:
         problems.append("no VA source (no annotation, transcript, vad_*.txt or audio)")

@@ -2,9 +2,8 @@
 
 Boxes are float arrays ``x0, y0, x1, y1``. The tracker follows the primary face (the
 largest when a track starts, then the detection that overlaps it most), so a participant
-video yields a single consistent track; short gaps are filled by linear interpolation
-and the box centre and size are median-smoothed over a window (TalkNet's demo: IoU
-tracking, gaps <= 10 frames, median kernel 13).
+video yields a single consistent track; :class:`vapdata.faces.pipeline.FaceTracker` holds
+or (with look-ahead) interpolates short gaps and median-smooths the box centre and size.
 """
 
 from __future__ import annotations
@@ -61,10 +60,10 @@ class PrimaryTrack:
         return self.last_box
 
 
-def interpolate_boxes(start: np.ndarray, end: np.ndarray, n_between: int) -> np.ndarray:
-    """``(n_between, 4)`` boxes linearly between two boxes (both ends excluded)."""
-    weights = np.arange(1, n_between + 1, dtype=np.float64)[:, None] / (n_between + 1)
-    return start[None, :4] * (1 - weights) + end[None, :4] * weights
+def interpolate_boxes(start: np.ndarray, end: np.ndarray, weights: list[float]) -> np.ndarray:
+    """``(len(weights), 4)`` boxes at the fractions ``weights`` of the way from start to end."""
+    w = np.asarray(weights, np.float64).reshape(-1, 1)
+    return start[None, :4] * (1 - w) + end[None, :4] * w
 
 
 def median_box(boxes: np.ndarray) -> np.ndarray:

@@ -5,10 +5,16 @@ never assumed. Samples are read with soundfile in blocks and resampled with soxr
 streaming resampler (a proper anti-aliasing filter), so memory is bounded by the block
 size, not by the file length. Level statistics (peak, RMS, clipping, silence) are
 measured on the source samples while streaming.
+
+Multi-channel files are mixed down to mono (the mean of the channels) unless a channel
+is picked; the mixdown is logged and recorded in :attr:`AudioStats.warnings` (the build
+copies it into the session's warnings), since channels holding different people would
+blend them into one track.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections.abc import Iterator
@@ -19,11 +25,14 @@ import numpy as np
 import soundfile as sf
 import soxr
 
-DEFAULT_SAMPLE_RATE = 16000
+from vapdata.constants import SAMPLE_RATE
+
 DEFAULT_BLOCK_S = 10.0
 CLIP_LEVEL = 0.999  # |x| at or above this (float full scale 1.0) counts as clipped
 SILENT_RMS_DBFS = -60.0  # a channel whose RMS is below this is reported silent
 RESAMPLE_QUALITY = "HQ"
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -38,10 +47,11 @@ class AudioStats:
     rms_dbfs: float
     clipped_fraction: float
     silent: bool
+    warnings: tuple[str, ...] = ()  # what reading changed, e.g. a multi-channel mixdown
 
     def to_json(self) -> dict:
         """JSON-safe dict (-inf dBFS of digital silence written as None)."""
-        out = dict(self.__dict__)
+        out = dict(self.__dict__, warnings=list(self.warnings))
         for key in ("peak_dbfs", "rms_dbfs"):
             out[key] = None if math.isinf(out[key]) else round(out[key], 2)
         return out
@@ -62,7 +72,7 @@ class AudioReader:
     def __init__(
         self,
         path: str | os.PathLike,
-        sample_rate: int = DEFAULT_SAMPLE_RATE,
+        sample_rate: int = SAMPLE_RATE,
         block_s: float = DEFAULT_BLOCK_S,
         channel: int | None = None,
     ) -> None:
@@ -77,7 +87,19 @@ class AudioReader:
         self.sample_rate = int(sample_rate)
         self.block_frames = max(1, int(round(block_s * self.info.samplerate)))
         self.channel = channel
+        self.warnings = self._mixdown_warnings()
         self._stats: AudioStats | None = None
+
+    def _mixdown_warnings(self) -> tuple[str, ...]:
+        """A warning naming the file and channel count when several channels become one."""
+        if self.channel is not None or self.info.channels == 1:
+            return ()
+        message = (
+            f"{self.path}: {self.info.channels} audio channels mixed down to mono; if they "
+            "hold different people, give each speaker a file of its own"
+        )
+        log.warning(message)
+        return (message,)
 
     @property
     def stats(self) -> AudioStats:
@@ -102,7 +124,7 @@ class AudioReader:
             tail = resampler.resample_chunk(np.zeros(0, dtype=np.float32), last=True)
             if tail.size:
                 yield tail.astype(np.float32, copy=False)
-        self._stats = meter.stats(self.info)
+        self._stats = meter.stats(self.info, self.warnings)
 
     def _resampler(self) -> soxr.ResampleStream | None:
         if self.info.samplerate == self.sample_rate:
@@ -130,7 +152,7 @@ class _LevelMeter:
         self.clipped += int(np.count_nonzero(magnitude >= CLIP_LEVEL))
         self.count += samples.size
 
-    def stats(self, info: sf._SoundFileInfo) -> AudioStats:
+    def stats(self, info: sf._SoundFileInfo, warnings: tuple[str, ...] = ()) -> AudioStats:
         rms = math.sqrt(self.sum_squares / self.count) if self.count else 0.0
         rms_dbfs = _dbfs(rms)
         return AudioStats(
@@ -142,6 +164,7 @@ class _LevelMeter:
             rms_dbfs=rms_dbfs,
             clipped_fraction=self.clipped / self.count if self.count else 0.0,
             silent=rms_dbfs < SILENT_RMS_DBFS,
+            warnings=warnings,
         )
 
 
@@ -151,7 +174,7 @@ def _dbfs(level: float) -> float:
 
 def iter_audio_blocks(
     path: str | os.PathLike,
-    sample_rate: int = DEFAULT_SAMPLE_RATE,
+    sample_rate: int = SAMPLE_RATE,
     block_s: float = DEFAULT_BLOCK_S,
     channel: int | None = None,
 ) -> Iterator[np.ndarray]:
@@ -161,7 +184,7 @@ def iter_audio_blocks(
 
 def load_audio(
     path: str | os.PathLike,
-    sample_rate: int = DEFAULT_SAMPLE_RATE,
+    sample_rate: int = SAMPLE_RATE,
     channel: int | None = None,
     block_s: float = DEFAULT_BLOCK_S,
 ) -> tuple[np.ndarray, AudioStats]:

@@ -28,6 +28,7 @@ from vapdata.synth.layout import (
     SessionPlan,
     media_names,
     plan_sessions,
+    session_capacity,
     write_annotations_a,
     write_annotations_b,
     write_metadata,
@@ -42,8 +43,10 @@ __all__ = [
     "MANIFEST_FILE",
     "Conversation",
     "SynthConfig",
+    "SynthError",
     "SyntheticSession",
     "TurnTakingStyle",
+    "check_request",
     "generate_conversation",
     "synthesize_corpus",
     "synthesize_session",
@@ -141,6 +144,20 @@ def _session_record(root: Path, folder: Path, plan: SessionPlan, session: Synthe
     }
 
 
+class SynthError(ValueError):
+    """A synthetic corpus that cannot be made as asked (the message says which value)."""
+
+
+def check_request(sessions: int, minutes: float, layout: str) -> None:
+    """Raise SynthError unless a corpus of this size and layout can be written."""
+    if layout not in LAYOUTS:
+        raise SynthError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if minutes <= 0:
+        raise SynthError(f"minutes must be > 0, got {minutes}")
+    if not 1 <= sessions <= session_capacity():
+        raise SynthError(f"NoXi numbering has room for 1 to {session_capacity()} sessions, got {sessions}")
+
+
 def synthesize_corpus(
     out: str | Path,
     sessions: int = 4,
@@ -157,10 +174,7 @@ def synthesize_corpus(
     ``config`` overrides sizes, rates and the turn-taking style (its ``minutes`` is
     replaced by ``minutes``). With ``drop_file`` the last session misses one file.
     """
-    if layout not in LAYOUTS:
-        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
-    if minutes <= 0:
-        raise ValueError(f"minutes must be > 0, got {minutes}")
+    check_request(sessions, minutes, layout)
     config = replace(config or SynthConfig(), minutes=minutes)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)

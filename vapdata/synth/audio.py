@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 import soxr
 
+from vapdata.constants import SAMPLE_RATE
 from vapdata.synth.conversation import Conversation, Syllable, Utterance
 
-SYNTH_RATE = 16_000
 # F1, F2, F3 (Hz) of a, e, i, o, u, schwa for an adult male voice; scaled per speaker.
 VOWEL_FORMANTS = np.array(
     [
@@ -82,7 +82,7 @@ def _formant_response(freqs: np.ndarray, formants: np.ndarray, f0: float) -> np.
 
 def _pulse_train(f0: np.ndarray, phase0: float) -> np.ndarray:
     """Unit impulses at every glottal period of the pitch track ``f0`` (Hz per sample)."""
-    phase = phase0 + np.cumsum(f0 / SYNTH_RATE)
+    phase = phase0 + np.cumsum(f0 / SAMPLE_RATE)
     pulses = np.zeros_like(phase)
     pulses[1:][np.diff(np.floor(phase)) > 0] = 1.0
     return pulses
@@ -91,14 +91,14 @@ def _pulse_train(f0: np.ndarray, phase0: float) -> np.ndarray:
 def _syllable_wave(
     syl: Syllable, f0: np.ndarray, voice: Voice, rng: np.random.Generator
 ) -> np.ndarray:
-    """One syllable at SYNTH_RATE: optional consonant burst, then a filtered vowel."""
+    """One syllable at SAMPLE_RATE: optional consonant burst, then a filtered vowel."""
     n = len(f0)
-    freqs = np.fft.rfftfreq(n, 1.0 / SYNTH_RATE)
+    freqs = np.fft.rfftfreq(n, 1.0 / SAMPLE_RATE)
     source = _pulse_train(f0, rng.random()) + 0.02 * rng.standard_normal(n)  # + aspiration
     formants = VOWEL_FORMANTS[syl.vowel] * voice.formant_scale
     vowel = np.fft.irfft(np.fft.rfft(source) * _formant_response(freqs, formants, f0.mean()), n)
-    burst_len = int(rng.uniform(0.025, 0.05) * SYNTH_RATE) if syl.consonant else 0
-    wave = vowel * _envelope(n, int(0.015 * SYNTH_RATE), int(0.03 * SYNTH_RATE))
+    burst_len = int(rng.uniform(0.025, 0.05) * SAMPLE_RATE) if syl.consonant else 0
+    wave = vowel * _envelope(n, int(0.015 * SAMPLE_RATE), int(0.03 * SAMPLE_RATE))
     if burst_len:
         wave[:burst_len] *= 0.2
         hiss = np.fft.rfft(rng.standard_normal(n))
@@ -110,7 +110,7 @@ def _syllable_wave(
 
 def _pitch_track(utterance: Utterance, voice: Voice, start: int, n: int) -> np.ndarray:
     """Per-sample f0 over an utterance: linear declination times smoothed syllable accents."""
-    t = (start + np.arange(n)) / SYNTH_RATE
+    t = (start + np.arange(n)) / SAMPLE_RATE
     progress = (t - utterance.start) / max(utterance.end - utterance.start, 1e-3)
     centres = [(s.start + s.end) / 2 for s in utterance.syllables]
     accents = np.interp(t, centres, [s.pitch for s in utterance.syllables])
@@ -120,12 +120,12 @@ def _pitch_track(utterance: Utterance, voice: Voice, start: int, n: int) -> np.n
 def render_speech(
     conv: Conversation, speaker: int, voice: Voice, rng: np.random.Generator
 ) -> np.ndarray:
-    """Clean speech of one speaker over the whole session at SYNTH_RATE, float64."""
-    out = np.zeros(int(np.ceil(conv.duration * SYNTH_RATE)) + 1)
+    """Clean speech of one speaker over the whole session at SAMPLE_RATE, float64."""
+    out = np.zeros(int(np.ceil(conv.duration * SAMPLE_RATE)) + 1)
     for utterance in conv.speech_of(speaker):
         for syl in utterance.syllables:
-            start = int(round(syl.start * SYNTH_RATE))
-            n = max(int(round(syl.end * SYNTH_RATE)) - start, 16)
+            start = int(round(syl.start * SAMPLE_RATE))
+            n = max(int(round(syl.end * SAMPLE_RATE)) - start, 16)
             f0 = _pitch_track(utterance, voice, start, n)
             out[start : start + n] += _syllable_wave(syl, f0, voice, rng)[: len(out) - start]
     return _scale_active(out, voice.level_dbfs)
@@ -143,13 +143,13 @@ def _scale_active(signal: np.ndarray, level_dbfs: float) -> np.ndarray:
 def render_breaths(
     conv: Conversation, speaker: int, level_dbfs: float, rng: np.random.Generator
 ) -> np.ndarray:
-    """Breath noise (band 300-2500 Hz, rising then falling) of one speaker at SYNTH_RATE."""
-    out = np.zeros(int(np.ceil(conv.duration * SYNTH_RATE)) + 1)
+    """Breath noise (band 300-2500 Hz, rising then falling) of one speaker at SAMPLE_RATE."""
+    out = np.zeros(int(np.ceil(conv.duration * SAMPLE_RATE)) + 1)
     for breath in (b for b in conv.breaths if b.speaker == speaker):
-        start = int(breath.start * SYNTH_RATE)
-        n = int((breath.end - breath.start) * SYNTH_RATE)
+        start = int(breath.start * SAMPLE_RATE)
+        n = int((breath.end - breath.start) * SAMPLE_RATE)
         spectrum = np.fft.rfft(rng.standard_normal(n))
-        freqs = np.fft.rfftfreq(n, 1.0 / SYNTH_RATE)
+        freqs = np.fft.rfftfreq(n, 1.0 / SAMPLE_RATE)
         spectrum[(freqs < 300) | (freqs > 2500)] = 0
         noise = np.fft.irfft(spectrum, n) * np.hanning(n)
         rms = np.sqrt(np.mean(noise**2)) + 1e-12
@@ -182,8 +182,8 @@ def render_channels(
     channels = []
     for s in (0, 1):
         close = speech[s] + breaths[s] + crosstalk * speech[1 - s]
-        if sample_rate != SYNTH_RATE:
-            close = soxr.resample(close, SYNTH_RATE, sample_rate)
+        if sample_rate != SAMPLE_RATE:
+            close = soxr.resample(close, SAMPLE_RATE, sample_rate)
         close = np.pad(close, (0, max(0, n_out - len(close))))[:n_out]
         channels.append(close + room_noise(n_out, sample_rate, room.noise_dbfs, rng))
     return np.clip(np.stack(channels, axis=1), -1.0, 1.0).astype(np.float32)

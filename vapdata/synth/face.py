@@ -11,7 +11,6 @@ hundred ms before a taken turn, without sound). Frames are encoded with PyAV as 
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ import av
 import cv2
 import numpy as np
 
+from vapdata.fsutil import atomic_output
 from vapdata.synth.audio import VOWEL_OPENNESS
 from vapdata.synth.conversation import Conversation
 
@@ -193,8 +193,7 @@ def write_video(
 ) -> Path:
     """Encode RGB frames as H.264/yuv420p MP4 at ``path`` (atomically, single-threaded)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with av.open(str(tmp), mode="w", format="mp4") as container:
+    with atomic_output(path) as tmp, av.open(str(tmp), mode="w", format="mp4") as container:
         stream = container.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
         stream.options = {"preset": "veryfast", "crf": "23", "threads": "1"}
@@ -203,5 +202,4 @@ def write_video(
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-    os.replace(tmp, path)
     return path

@@ -1,4 +1,4 @@
-"""Write synthetic sessions in the on-disk layouts of NoXi (docs/reference.md §9).
+"""Write synthetic sessions in the on-disk layouts of NoXi (../shared/docs/reference.md §9).
 
 - A (NOVA database): ``NNN_YYYY-MM-DD_City/<role>.audio.wav``, ``<role>.video.mp4``,
   ``voiceactivity.<role>.synth.annotation`` (+ ``~``), ``transcription.<role>.synth.
@@ -18,9 +18,7 @@ from __future__ import annotations
 import datetime as dt
 import io
 import itertools
-import os
 import re
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +36,7 @@ from vapdata.annotations.nova import (
     write_annotation,
 )
 from vapdata.annotations.vadtxt import write_vad_txt
-from vapdata.fsutil import atomic_write_bytes
+from vapdata.fsutil import atomic_output, atomic_write_bytes
 from vapdata.synth.conversation import Conversation
 
 LAYOUTS = ("A", "B", "C")
@@ -84,6 +82,11 @@ class SessionPlan:
         return root / f"{self.site}_{self.number - SITES[self.site][0] + 1:02d}"
 
 
+def session_capacity() -> int:
+    """How many sessions the NoXi numbering of the sites has room for (84)."""
+    return sum(last - first + 1 for first, last, _, _ in SITES.values())
+
+
 def plan_sessions(
     n: int, layout: str, fps_30_every: int = 3, drop_file: bool = True
 ) -> list[SessionPlan]:
@@ -92,9 +95,6 @@ def plan_sessions(
     Every ``fps_30_every``-th session (the 2nd, 5th, ...) is filmed at 30 fps; with
     ``drop_file`` the last session of a corpus of 2 or more misses one file.
     """
-    capacity = sum(last - first + 1 for first, last, _, _ in SITES.values())
-    if not 1 <= n <= capacity:
-        raise ValueError(f"NoXi numbering has room for 1 to {capacity} sessions, got {n}")
     plans, used = [], dict.fromkeys(SITES, 0)
     rotation = itertools.cycle(SITES)
     for i in range(n):
@@ -123,15 +123,8 @@ def _dropped_file(layout: str) -> str:
 
 def write_wav(path: Path, samples: np.ndarray, sample_rate: int, subtype: str = "PCM_24") -> Path:
     """Write mono PCM WAV atomically (NoXi: 48 kHz, 24 bit)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_output(path) as tmp:
         sf.write(tmp, samples, sample_rate, subtype=subtype, format="WAV")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

@@ -9,9 +9,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from vapmodel.backbone_names import BACKBONES
 from vapmodel.backbones.base import Backbone
+from vapmodel.backbones.checkpoints import torchscript_allowed
 
-BACKBONES = ("talknet", "whisper_flamingo", "cpc_resnet")
 SIZES = ("tiny", "base")
 
 
@@ -45,20 +46,24 @@ _FACTORIES: dict[str, Callable[..., Backbone]] = {
 }
 
 
-def build_backbone(name: str, size: str = "base", causal: bool = True, **options) -> Backbone:
+def build_backbone(
+    name: str, size: str = "base", causal: bool = True, allow_torchscript: bool = False, **options
+) -> Backbone:
     """The backbone called ``name`` ("talknet", "whisper_flamingo", "cpc_resnet").
 
     ``size="tiny"`` gives the test-sized random network; checkpoint paths in ``options``
     (``checkpoint`` for TalkNet; ``cpc_checkpoint``/``r3d_checkpoint`` for the baseline;
     see :func:`vapmodel.backbones.whisper_flamingo.build_whisper_flamingo`) load pretrained
     weights strictly. Paths that do not exist raise ``FileNotFoundError`` naming them.
+    TorchScript checkpoints hold code and are refused unless ``allow_torchscript`` is true.
     """
     if name not in _FACTORIES:
         raise ValueError(f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)}")
     for key, value in options.items():
         if key.endswith("checkpoint") and value and not Path(value).exists():
             raise FileNotFoundError(f"{key} {value!r} does not exist")
-    return _FACTORIES[name](size, causal, **options)
+    with torchscript_allowed(allow_torchscript):
+        return _FACTORIES[name](size, causal, **options)
 
 
 __all__ = ["BACKBONES", "SIZES", "Backbone", "build_backbone"]

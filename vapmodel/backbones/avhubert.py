@@ -14,8 +14,10 @@ Dropouts are left out: the encoder is used frozen, adapted through LoRA.
 Causal mode (``causal=True``): the frontend's temporal convolution (kernel 5) is padded
 on the left only (its trained, centred kernel then lags by 2 frames), the convolutional
 position embedding keeps only its taps at offsets <= 0 (the kernel is centred, so the
-past taps keep their trained relative positions), self-attention is masked, and batch-norm always uses its running statistics (batch
-statistics would mix frames across time and samples; see ``frozen_batchnorm``).
+past taps keep their trained relative positions), self-attention is masked (to the last
+``context_frames`` frames once MM-VAP sets a context limit), and batch-norm always uses
+its running statistics (batch statistics would mix frames across time and samples; see
+``frozen_batchnorm``). Every causal layer also runs incrementally (see :mod:`.streaming`).
 
 Input: 88x88 grayscale mouth crops, see :func:`mouth_rois` for how they are cut from the
 toolkit's face crops.
@@ -31,8 +33,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from vapdata.faces.crop import DEFAULT_CROP, mouth_roi
 from vapmodel.backbones.base import keep_batchnorm_frozen
-from vapmodel.backbones.causal import CausalConv3d, causal_attention_mask
+from vapmodel.backbones.causal import CausalConv3d
 from vapmodel.backbones.checkpoints import (
     CheckpointError,
     load_checkpoint,
@@ -40,13 +43,16 @@ from vapmodel.backbones.checkpoints import (
     state_dict_of,
     sub_state_dict,
 )
+from vapmodel.backbones.speed import ChannelsLastMaxPool3d
+from vapmodel.backbones.streaming import cached_attention, with_history
 
 MOUTH_SIZE = 88
 # AV-HuBERT's input normalisation, after scaling pixels to [0, 1].
 MOUTH_MEAN = 0.421
 MOUTH_STD = 0.165
-# Mouth region in a face crop: centre row, centre column, side, as fractions (see mouth_rois).
-MOUTH_ROI = (0.70, 0.50, 0.50)
+# Mouth region in a face crop: centre row, centre column, side, as fractions (see mouth_rois),
+# in the crops of the build's default preset.
+MOUTH_ROI = mouth_roi(DEFAULT_CROP)
 # Keys of official checkpoints that the video-only encoder does not use.
 UNUSED_KEYS = ("feature_extractor_audio.", "mask_emb", "final_proj.", "label_embs_concat")
 
@@ -85,15 +91,12 @@ def mouth_rois(faces: Tensor, roi: tuple[float, float, float] = MOUTH_ROI) -> Te
     """AV-HuBERT input from face crops: (B, T, H, W) in 0-255 -> normalised (B, T, 88, 88).
 
     AV-HuBERT was trained on 96x96 mouth regions cut around the mouth landmarks of faces
-    aligned to a mean face, and tested on their 88x88 centre; in them the lips span about
-    half the width. The toolkit's face crops (vapdata.faces, defaults ``margin=0.25``,
-    ``offset_y=0``) are squares 1.5 face-boxes wide centred on the box: the box fills the
-    central 2/3 of the crop and the mouth, about 77 % down the box, lies at about 0.70 of
-    the crop height, horizontally centred, about 0.27 of the crop wide. ``roi`` = (centre
-    row, centre column, side) as fractions of the crop, default (0.70, 0.50, 0.50): the
-    stand-in for AV-HuBERT's 96x96 region (no landmark alignment). Its central 88/96 is
-    resized to 88x88 (bilinear), scaled to [0, 1] and normalised with AV-HuBERT's mean
-    0.421 and std 0.165. Other crop settings need another ``roi``.
+    aligned to a mean face, and tested on their 88x88 centre. ``roi`` = (centre row, centre
+    column, side) as fractions of the crop is the stand-in for that region (no landmark
+    alignment); it depends on how the crops were framed: ``vapdata.faces.crop.mouth_roi(preset)``
+    gives it for each crop preset of ``vapdata build`` (default: the default preset's).
+    Its central 88/96 is resized to 88x88 (bilinear), scaled to [0, 1] and normalised with
+    AV-HuBERT's mean 0.421 and std 0.165.
     """
     height, width = faces.shape[-2:]
     centre_y, centre_x, side = roi
@@ -163,7 +166,7 @@ class LipFrontend(nn.Module):
             CausalConv3d(1, channels, (5, 7, 7), stride=(1, 2, 2), padding=(2, 3, 3), bias=False, causal=causal),
             nn.BatchNorm3d(channels),
             nn.PReLU(channels),
-            nn.MaxPool3d((1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1)),
+            ChannelsLastMaxPool3d((1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1)),
         )
         self.trunk = ResNetTrunk(channels)
 
@@ -208,7 +211,8 @@ class ConvPositionalEmbedding(nn.Module):
         weight = self.weight_v * (self.weight_g / self.weight_v.norm(dim=(0, 1), keepdim=True))
         half = weight.shape[-1] // 2
         if self.causal:
-            return F.conv1d(F.pad(x, (half, 0)), weight[..., : half + 1], self.bias, groups=self.groups)
+            past = with_history(self, x, dim=-1, keep=half, fill=0.0)
+            return F.conv1d(past, weight[..., : half + 1], self.bias, groups=self.groups)
         out = F.conv1d(x, weight, self.bias, padding=half, groups=self.groups)
         return out[..., : x.shape[-1]]  # an even kernel gives one frame too many
 
@@ -224,13 +228,17 @@ class SelfAttention(nn.Module):
         self.v_proj = nn.Linear(width, width)
         self.out_proj = nn.Linear(width, width)
 
-    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
+        """Full attention, or causal attention to the last ``window`` frames (None: all;
+        streaming, over the cached keys and values of the earlier frames too)."""
         def heads(projected: Tensor) -> Tensor:
             return projected.view(*x.shape[:2], self.heads, -1).transpose(1, 2)
 
-        attended = F.scaled_dot_product_attention(
-            heads(self.q_proj(x)), heads(self.k_proj(x)), heads(self.v_proj(x)), attn_mask=mask
-        )
+        q, k, v = heads(self.q_proj(x)), heads(self.k_proj(x)), heads(self.v_proj(x))
+        if causal:
+            attended = cached_attention(self, q, k, v, window)
+        else:
+            attended = F.scaled_dot_product_attention(q, k, v)
         return self.out_proj(attended.transpose(1, 2).flatten(2))
 
 
@@ -245,8 +253,8 @@ class EncoderLayer(nn.Module):
         self.fc2 = nn.Linear(dims.ffn, dims.width)
         self.final_layer_norm = nn.LayerNorm(dims.width)
 
-    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
-        x = x + self.self_attn(self.self_attn_layer_norm(x), mask)
+    def forward(self, x: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
+        x = x + self.self_attn(self.self_attn_layer_norm(x), causal, window)
         return x + self.fc2(F.gelu(self.fc1(self.final_layer_norm(x))))
 
 
@@ -256,6 +264,7 @@ class TransformerEncoder(nn.Module):
     def __init__(self, dims: AVHubertDims, causal: bool) -> None:
         super().__init__()
         self.causal = causal
+        self.context_frames: int | None = None
         self.pos_conv = nn.Sequential(
             ConvPositionalEmbedding(dims.width, dims.conv_pos, dims.conv_pos_groups, causal), nn.GELU()
         )
@@ -264,9 +273,8 @@ class TransformerEncoder(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:  # x: (B, T, D)
         x = x + self.pos_conv(x.transpose(1, 2)).transpose(1, 2)
-        mask = ~causal_attention_mask(x.shape[1], device=x.device) if self.causal else None
         for layer in self.layers:
-            x = layer(x, mask)
+            x = layer(x, self.causal, self.context_frames)
         return self.layer_norm(x)
 
 
@@ -296,7 +304,10 @@ class AVHubertVisualEncoder(nn.Module):
         return self
 
     def forward(self, mouths: Tensor) -> Tensor:
-        video = self.feature_extractor_video(mouths)
+        return self.encode_frames(self.feature_extractor_video(mouths))
+
+    def encode_frames(self, video: Tensor) -> Tensor:
+        """:meth:`forward` from the per-frame ``feature_extractor_video`` output (the cacheable frontend)."""
         features = torch.cat([torch.zeros_like(video), video], dim=-1)  # no audio input
         return self.encoder(self.post_extract_proj(self.layer_norm(features)))
 

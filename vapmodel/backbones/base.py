@@ -8,11 +8,14 @@ video frame, and 112×112 grayscale faces in 0–255 at 25 fps.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 from torch import Tensor, nn
 
-SAMPLE_RATE = 16_000
-VIDEO_FPS = 25
-SAMPLES_PER_FRAME = SAMPLE_RATE // VIDEO_FPS  # 640
+from vapdata.constants import FRAME_HZ as VIDEO_FPS
+from vapdata.constants import SAMPLE_RATE, SAMPLES_PER_FRAME
+
+__all__ = ["SAMPLES_PER_FRAME", "SAMPLE_RATE", "VIDEO_FPS", "Backbone", "keep_batchnorm_frozen"]
 
 
 class Backbone(nn.Module):
@@ -38,6 +41,15 @@ class Backbone(nn.Module):
     # samples and frames (future ones included, breaking causality), and the pretrained
     # running statistics are what the weights expect.
     freeze_batchnorm: bool = True
+    # Whether every layer runs incrementally (vapmodel.backbones.streaming), so that
+    # vapmodel.stream.StreamingPredictor can feed it one frame at a time.
+    streams: bool = False
+    # The pretrained per-frame frontend (vapmodel.frontend, the feature cache): the keys of
+    # :meth:`features` it reads (time on axis 1), the frames of past its causal receptive
+    # field reaches back, and its sub-module names. Empty: no split, :meth:`encode` only.
+    frontend_inputs: tuple[str, ...] = ()
+    frontend_lead_frames: int = 0
+    frontend_modules: tuple[str, ...] = ()
 
     def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
         """Input features for :meth:`encode` from raw audio and faces (no learnable weights)."""
@@ -47,8 +59,22 @@ class Backbone(nn.Module):
         """Embeddings (B, T, dim) from the output of :meth:`features`."""
         raise NotImplementedError
 
+    def frontend(self, **inputs: Tensor) -> dict[str, Tensor]:
+        """Per-frame outputs (B, T, C) of the pretrained frontend from its ``frontend_inputs``."""
+        raise NotImplementedError
+
+    def trunk(self, **features: Tensor) -> Tensor:
+        """Embeddings (B, T, dim) from the other features plus the :meth:`frontend` outputs;
+        ``encode(**f) == trunk(**rest, **frontend(**inputs))``."""
+        raise NotImplementedError
+
     def forward(self, audio: Tensor, faces: Tensor) -> Tensor:
         return self.encode(**self.features(audio, faces))
+
+    def conv_batchnorm_pairs(self) -> Iterator[tuple[str, str]]:
+        """(convolution, BatchNorm applied right to its output) sub-module names, which
+        inference may fold into one (:func:`vapmodel.backbones.speed.fold_batchnorms`)."""
+        return iter(())
 
     def train(self, mode: bool = True) -> Backbone:
         super().train(mode)

@@ -9,10 +9,14 @@ unchanged) and switch between the official behaviour (``causal=False``) and a ca
 - :class:`CausalConv1d`, :class:`CausalConv2d`, :class:`CausalConv3d`: ``nn.ConvNd`` with
   the time axis padded on the left only when causal (see :func:`causal_padding`).
 - :class:`GlobalLayerNorm`: Conv-TasNet's global layer norm (over channels and time); when
-  causal, the cumulative layer norm (statistics over channels and frames <= t).
-- :func:`cumulative_mean`: a running mean over time, the causal replacement of a global
-  average pool over time (e.g. squeeze-excitation).
+  causal, the cumulative layer norm (statistics over channels and frames <= t), bounded to
+  the last ``context_frames`` frames once a context limit is set.
+- :func:`cumulative_mean`: a running (windowed) mean over time, the causal replacement of
+  a global average pool over time (e.g. squeeze-excitation).
 - :func:`causal_attention_mask`: the mask that stops attention from looking ahead.
+
+Every layer here that looks at the past goes through :mod:`.streaming`, so it also runs
+one frame at a time inside an active :class:`~.streaming.StreamState`.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from .streaming import active_stream, cumulative_mean, windowed_mean, with_history
 
 __all__ = [
     "CausalConvMixin",
@@ -69,18 +75,24 @@ class CausalConvMixin:
     time_dim: int
 
     def forward(self, x: Tensor) -> Tensor:
+        """Offline: pad time causally. Streaming: the last inputs of the earlier calls come
+        first instead of the left padding (the new frames must fill whole stride blocks)."""
         if not self.causal:
             return super().forward(x)  # type: ignore[misc]
         n_spatial = x.dim() - 2
-        time_axis = self.time_dim % x.dim() - 2
+        time_dim = self.time_dim % x.dim()
+        time_axis = time_dim - 2
+        left, right = causal_padding(
+            self.kernel_size[time_axis], self.stride[time_axis], self.dilation[time_axis]
+        )
+        if active_stream() is not None:
+            if x.shape[time_dim] % self.stride[time_axis]:
+                raise ValueError(f"a stream step must give whole stride blocks of {self.stride[time_axis]} frames")
+            right = 0
+        x = with_history(self, x, time_dim, keep=left, fill=0.0)
         pads: list[int] = []
         for axis in reversed(range(n_spatial)):
-            if axis == time_axis:
-                pads += causal_padding(
-                    self.kernel_size[axis], self.stride[axis], self.dilation[axis]
-                )
-            else:
-                pads += [self.padding[axis], self.padding[axis]]
+            pads += [0, right] if axis == time_axis else [self.padding[axis], self.padding[axis]]
         conv = _CONV_FUNCTIONS[n_spatial]
         return conv(F.pad(x, pads), self.weight, self.bias, self.stride, 0, self.dilation, self.groups)
 
@@ -124,35 +136,31 @@ class CausalConv3d(CausalConvMixin, nn.Conv3d):
         self.time_dim = time_dim
 
 
-def cumulative_mean(x: Tensor, dim: int = -1) -> Tensor:
-    """Running mean along ``dim``: element t is the mean of elements 0..t."""
-    dim = dim % x.dim()
-    shape = [1] * x.dim()
-    shape[dim] = x.shape[dim]
-    counts = torch.arange(1, x.shape[dim] + 1, device=x.device, dtype=x.dtype).view(shape)
-    return x.cumsum(dim) / counts
-
-
 class GlobalLayerNorm(nn.Module):
     """Layer norm over channels and time of (B, C, T), affine per channel (Conv-TasNet gLN).
 
     Parameters ``gamma``/``beta`` of shape (1, C, 1) as in Conv-TasNet and TalkNet.
     With ``causal=True`` the statistics at frame t use only frames 0..t (cumulative layer
     norm, cLN), so the first frames are normalised with few statistics but never with
-    future ones.
+    future ones; with a context limit (``context_frames`` video frames, ``rate`` frames
+    of this layer per video frame), only the last ``context_frames · rate`` frames: a
+    bounded statistic that a stream keeps in a buffer.
     """
 
-    def __init__(self, channels: int, eps: float = 1e-8, causal: bool = True) -> None:
+    def __init__(self, channels: int, eps: float = 1e-8, causal: bool = True, rate: int = 1) -> None:
         super().__init__()
         self.gamma = nn.Parameter(torch.ones(1, channels, 1))
         self.beta = nn.Parameter(torch.zeros(1, channels, 1))
         self.eps = eps
         self.causal = causal
+        self.rate = rate
+        self.context_frames: int | None = None
 
     def forward(self, x: Tensor) -> Tensor:
         if self.causal:
-            mean = cumulative_mean(x.mean(dim=1, keepdim=True), dim=2)
-            mean_sq = cumulative_mean(x.pow(2).mean(dim=1, keepdim=True), dim=2)
+            window = None if self.context_frames is None else self.context_frames * self.rate
+            moments = torch.cat([x.mean(dim=1, keepdim=True), x.pow(2).mean(dim=1, keepdim=True)], dim=1)
+            mean, mean_sq = windowed_mean(self, moments, window).split(1, dim=1)
             var = (mean_sq - mean.pow(2)).clamp_min(0.0)
         else:
             mean = x.mean(dim=(1, 2), keepdim=True)

@@ -10,7 +10,13 @@ Two deliberate changes from the originals, both weight-compatible:
 - the ResNet keeps full temporal resolution (temporal stride 1 everywhere; strides are not
   stored in the weights), so there is one visual feature per video frame;
 - in causal mode every temporal convolution is padded on the left only, so no output at
-  frame t depends on a later input. CPC's context network is a forward RNN (causal already).
+  frame t depends on a later input. CPC's context network is a forward RNN (causal
+  already); in causal mode its output at frame t is the RNN run from a zero state over the
+  last ``cpc_window`` frames only (128 frames = 1.28 s, the window CPC was trained on), so
+  what a frame sees does not depend on where its window or stream started.
+
+Every causal layer runs incrementally too (see :mod:`.streaming`); the fusion's attention
+sees the last ``context_frames`` video frames once MM-VAP sets a context limit.
 """
 
 from __future__ import annotations
@@ -24,8 +30,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from vapmodel.backbones.base import SAMPLES_PER_FRAME, Backbone
-from vapmodel.backbones.causal import CausalConv1d, CausalConv3d, causal_attention_mask, set_causal
+from vapmodel.backbones.causal import CausalConv1d, CausalConv3d, set_causal
 from vapmodel.backbones.checkpoints import load_checkpoint, load_state_dict_strict, state_dict_of
+from vapmodel.backbones.streaming import multihead_attention, with_history
 
 CPC_DOWNSAMPLING = 160  # audio samples per CPC frame (100 Hz at 16 kHz)
 CPC_FRAMES_PER_VIDEO_FRAME = SAMPLES_PER_FRAME // CPC_DOWNSAMPLING  # 4
@@ -42,6 +49,7 @@ class CPCResNetConfig:
     cpc_context: int = 256
     cpc_layers: int = 2
     cpc_rnn: str = "GRU"  # "GRU" or "LSTM", as stored in the CPC checkpoint config
+    cpc_window: int = 128  # causal mode: CPC frames the context network runs over (CPC's 1.28 s)
     resnet_widths: tuple[int, int, int, int] = (64, 128, 256, 512)
     fusion_heads: int = 8
     dim: int = 256
@@ -100,17 +108,42 @@ class CPCEncoder(nn.Module):
 
 
 class CPCContext(nn.Module):
-    """CPC's autoregressive context network (forward GRU or LSTM), key ``baseNet``."""
+    """CPC's autoregressive context network (forward GRU or LSTM), key ``baseNet``.
 
-    def __init__(self, hidden: int, context: int, layers: int, rnn: str) -> None:
+    Non-causal (official): one run over the whole sequence. Causal: output t is the run from
+    a zero state over frames t − window + 1 … t, a bounded receptive field that a stream
+    keeps as its last ``window − 1`` inputs (exact, at ``window`` times the recurrent cost).
+    """
+
+    WINDOW_BATCH = 512  # windows per recurrent call: bounds the memory of the unfolded input
+
+    def __init__(self, hidden: int, context: int, layers: int, rnn: str, window: int) -> None:
         super().__init__()
         kinds = {"GRU": nn.GRU, "LSTM": nn.LSTM}
         if rnn not in kinds:
             raise ValueError(f"CPC context network must be GRU or LSTM, got {rnn!r}")
         self.baseNet = kinds[rnn](hidden, context, num_layers=layers, batch_first=True)
+        self.window = window
+        self.causal = True
 
     def forward(self, x: Tensor) -> Tensor:  # (B, L, C) -> (B, L, context)
-        return self.baseNet(x)[0]
+        return self._windowed(x) if self.causal else self.baseNet(x)[0]
+
+    def _windowed(self, x: Tensor) -> Tensor:
+        window = self.window
+        joined = with_history(self, x, dim=1, keep=window - 1)
+        first = joined.shape[1] - x.shape[1]  # where the new frames start
+        # Frames less than a window from the start of the sequence: one run from frame 0.
+        n_short = max(0, min(joined.shape[1], window - 1) - first)
+        parts = [self.baseNet(joined[:, : first + n_short])[0][:, first:]] if n_short else []
+        if n_short < x.shape[1]:
+            windows = joined.unfold(1, window, 1)[:, first + n_short - window + 1 :]  # (B, n, C, window)
+            step = max(1, self.WINDOW_BATCH // x.shape[0])
+            for start in range(0, windows.shape[1], step):
+                part = windows[:, start : start + step]
+                flat = part.permute(0, 1, 3, 2).reshape(-1, window, x.shape[2])
+                parts.append(self.baseNet(flat)[0][:, -1].view(x.shape[0], part.shape[1], -1))
+        return torch.cat(parts, dim=1)
 
 
 class CPC(nn.Module):
@@ -119,7 +152,8 @@ class CPC(nn.Module):
     def __init__(self, config: CPCResNetConfig) -> None:
         super().__init__()
         self.gEncoder = CPCEncoder(config.cpc_hidden)
-        self.gAR = CPCContext(config.cpc_hidden, config.cpc_context, config.cpc_layers, config.cpc_rnn)
+        self.gAR = CPCContext(config.cpc_hidden, config.cpc_context, config.cpc_layers, config.cpc_rnn,
+                              config.cpc_window)
 
     def forward(self, audio: Tensor) -> Tensor:  # (B, S) -> (B, S / 160, context)
         encoded = self.gEncoder(audio.unsqueeze(1)).transpose(1, 2)
@@ -190,10 +224,13 @@ class CrossAttentionFusion(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
         self.norm2 = nn.LayerNorm(dim)
         self.dropout = nn.Dropout(dropout)
+        self.context_frames: int | None = None
 
     def forward(self, audio: Tensor, video: Tensor, causal: bool) -> Tensor:
-        mask = causal_attention_mask(audio.shape[1], device=audio.device) if causal else None
-        attended = self.attn(audio, video, video, attn_mask=mask, need_weights=False)[0]
+        if causal:
+            attended = multihead_attention(self.attn, audio, video, self.context_frames)
+        else:
+            attended = self.attn(audio, video, video, need_weights=False)[0]
         x = self.norm1(audio + self.dropout(attended))
         return self.norm2(x + self.dropout(self.ffn(x)))
 
@@ -221,6 +258,7 @@ class CPCResNet(Backbone):
     lora_r = 8
     lora_alpha = 16
     new_modules = ("audio_proj", "video_proj", "fusion")
+    streams = True
 
     def set_causal(self, causal: bool) -> None:
         """Switch every temporal convolution and the fusion mask between causal and not."""

@@ -11,8 +11,10 @@ Differences from the official code, both deliberate:
   and time into one sequence, so neighbouring samples leak into each other's 3D conv).
 - ``causal=True`` (the MM-VAP default) makes every output frame t depend only on inputs up
   to frame t: temporal convolutions are padded on the left only, the squeeze-excitation
-  pool and the global layer norm use running (cumulative) statistics, and the three
-  attention layers are masked. The same weights load in both modes.
+  pool and the global layer norm use running statistics, and the three attention layers
+  are masked; with a context limit (``context_frames``, set by MM-VAP) the statistics and
+  the attention see only the last ``context_frames`` frames. The same weights load in
+  both modes. Every causal layer also runs incrementally (see :mod:`.streaming`).
 
 Input: MFCCs (B, 4T, 13) at 100 Hz (see :meth:`TalkNet.mfcc`) and grayscale faces
 (B, T, 112, 112) in 0–255 at 25 fps. Output: the fused audio-visual embedding (B, T, 256).
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Hashable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -30,16 +33,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .base import SAMPLE_RATE, SAMPLES_PER_FRAME, Backbone
-from .causal import (
-    CausalConv1d,
-    CausalConv2d,
-    CausalConv3d,
-    GlobalLayerNorm,
-    causal_attention_mask,
-    cumulative_mean,
-    set_causal,
-)
+from .causal import CausalConv1d, CausalConv2d, CausalConv3d, GlobalLayerNorm, set_causal
 from .checkpoints import CheckpointError, load_checkpoint, load_state_dict_strict
+from .speed import ChannelsLastMaxPool3d
+from .streaming import multihead_attention, windowed_mean, with_history
 
 __all__ = ["TalkNet", "TalkNetConfig", "mfcc"]
 
@@ -122,7 +119,9 @@ def _mfcc_matrices(nfft: int, nfilt: int, numcep: int, ceplifter: int) -> tuple[
     return fbank, dct * lifter
 
 
-def mfcc(audio: Tensor, n_video_frames: int | None = None, causal: bool = False) -> Tensor:
+def mfcc(
+    audio: Tensor, n_video_frames: int | None = None, causal: bool = False, stream_key: Hashable = "mfcc"
+) -> Tensor:
     """TalkNet's input features: 13 MFCCs at 100 Hz from 16 kHz float audio (B, S) in [-1, 1].
 
     Identical to ``python_speech_features.mfcc(int16_audio, 16000, numcep=13)`` (25 ms
@@ -134,15 +133,19 @@ def mfcc(audio: Tensor, n_video_frames: int | None = None, causal: bool = False)
 
     ``causal=True`` delays the audio by 15 ms (240 zero samples in front), so MFCC frame j
     ends exactly at sample 160·(j + 1) and no feature of video frame t reads audio of
-    frame t + 1 (the plain framing's last window of each frame reaches 15 ms ahead).
+    frame t + 1 (the plain framing's last window of each frame reaches 15 ms ahead). In a
+    stream (see :mod:`.streaming`, state under ``stream_key``) those 240 samples, and the
+    one before them for the preemphasis, are the end of the previous step's audio.
     """
     frame_len, frame_step, nfft = 400, 160, 512
     if n_video_frames is None:
         n_video_frames = audio.shape[1] // SAMPLES_PER_FRAME
-    if causal:
-        audio = F.pad(audio, (frame_len - frame_step, 0))
     x = audio.to(torch.float64) * INT16_SCALE
-    x = torch.cat([x[:, :1], x[:, 1:] - 0.97 * x[:, :-1]], dim=1)
+    if causal:
+        x = with_history(stream_key, x, dim=1, keep=frame_len - frame_step + 1, fill=0.0)
+        x = x[:, 1:] - 0.97 * x[:, :-1]
+    else:
+        x = torch.cat([x[:, :1], x[:, 1:] - 0.97 * x[:, :-1]], dim=1)
     n_samples = x.shape[1]
     n_frames = 1 if n_samples <= frame_len else 1 + math.ceil((n_samples - frame_len) / frame_step)
     x = F.pad(x, (0, (n_frames - 1) * frame_step + frame_len - n_samples))
@@ -166,19 +169,24 @@ def mfcc(audio: Tensor, n_video_frames: int | None = None, causal: bool = False)
 
 
 class _SqueezeExcitation(nn.Module):
-    """Channel gates from pooled features; the pool is a running mean over time when causal."""
+    """Channel gates from pooled features; the pool is a running mean over time when causal,
+    over the last ``context_frames · rate`` frames (``rate`` frames per video frame) once
+    a context limit is set."""
 
-    def __init__(self, channels: int, reduction: int, causal: bool) -> None:
+    def __init__(self, channels: int, reduction: int, causal: bool, rate: int) -> None:
         super().__init__()
         hidden = channels // reduction
         self.fc = nn.Sequential(
             nn.Linear(channels, hidden), nn.ReLU(), nn.Linear(hidden, channels), nn.Sigmoid()
         )
         self.causal = causal
+        self.rate = rate
+        self.context_frames: int | None = None
 
     def forward(self, x: Tensor) -> Tensor:  # (B, C, F, T)
         if self.causal:
-            pooled = cumulative_mean(x.mean(dim=2), dim=-1)  # (B, C, T)
+            window = None if self.context_frames is None else self.context_frames * self.rate
+            pooled = windowed_mean(self, x.mean(dim=2), window)  # (B, C, T)
             gates = self.fc(pooled.transpose(1, 2)).transpose(1, 2).unsqueeze(2)
         else:
             gates = self.fc(x.mean(dim=(2, 3)))[:, :, None, None]
@@ -188,14 +196,14 @@ class _SqueezeExcitation(nn.Module):
 class _SEBasicBlock(nn.Module):
     """conv3×3 → ReLU → BN → conv3×3 → BN → SE, plus the (downsampled) residual, → ReLU."""
 
-    def __init__(self, inplanes: int, planes: int, stride: int, reduction: int, causal: bool) -> None:
+    def __init__(self, inplanes: int, planes: int, stride: int, reduction: int, causal: bool, rate: int) -> None:
         super().__init__()
         self.conv1 = CausalConv2d(inplanes, planes, 3, stride=stride, padding=1, bias=False,
                                   causal=causal)
         self.bn1 = nn.BatchNorm2d(planes)
         self.conv2 = CausalConv2d(planes, planes, 3, padding=1, bias=False, causal=causal)
         self.bn2 = nn.BatchNorm2d(planes)
-        self.se = _SqueezeExcitation(planes, reduction, causal)
+        self.se = _SqueezeExcitation(planes, reduction, causal, rate)
         self.downsample = None
         if stride != 1 or inplanes != planes:
             # A 1×1 convolution looks at one frame only, so it is causal as it is.
@@ -221,9 +229,11 @@ class _AudioEncoder(nn.Module):
         self.bn1 = nn.BatchNorm2d(channels[0])
         strides = (1, 2, 2, 1)
         inplanes = channels[0]
+        rate = MFCC_PER_FRAME  # time steps per video frame, halved by each strided layer
         for index, (blocks, planes, stride) in enumerate(zip(config.audio_blocks, channels, strides)):
-            layer = [_SEBasicBlock(inplanes, planes, stride, config.se_reduction, causal)]
-            layer += [_SEBasicBlock(planes, planes, 1, config.se_reduction, causal)
+            rate //= stride
+            layer = [_SEBasicBlock(inplanes, planes, stride, config.se_reduction, causal, rate)]
+            layer += [_SEBasicBlock(planes, planes, 1, config.se_reduction, causal, rate)
                       for _ in range(blocks - 1)]
             self.add_module(f"layer{index + 1}", nn.Sequential(*layer))
             inplanes = planes
@@ -294,7 +304,7 @@ class _VisualFrontend(nn.Module):
                          bias=False, causal=causal),
             nn.BatchNorm3d(channels[0], momentum=0.01, eps=0.001),
             nn.ReLU(),
-            nn.MaxPool3d((1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1)),
+            ChannelsLastMaxPool3d((1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1)),
         )
         self.resnet = _VisualResNet(channels)
 
@@ -364,15 +374,17 @@ class _AttentionLayer(nn.Module):
         self.dropout1 = nn.Dropout(dropout)
         self.dropout2 = nn.Dropout(dropout)
         self.causal = causal
+        self.context_frames: int | None = None
 
     def forward(self, src: Tensor, tar: Tensor) -> Tensor:  # (B, T, C) each
-        src, tar = src.transpose(0, 1), tar.transpose(0, 1)
-        mask = causal_attention_mask(src.shape[0], device=src.device) if self.causal else None
-        attended = self.self_attn(tar, src, src, attn_mask=mask, need_weights=False)[0]
+        if self.causal:
+            attended = multihead_attention(self.self_attn, tar, src, self.context_frames)
+        else:
+            src_t, tar_t = src.transpose(0, 1), tar.transpose(0, 1)
+            attended = self.self_attn(tar_t, src_t, src_t, need_weights=False)[0].transpose(0, 1)
         src = self.norm1(src + self.dropout1(attended))
         ffn = self.linear2(self.dropout(F.relu(self.linear1(src))))
-        src = self.norm2(src + self.dropout2(ffn))
-        return src.transpose(0, 1)
+        return self.norm2(src + self.dropout2(ffn))
 
 
 class _TalkNetModel(nn.Module):
@@ -390,16 +402,18 @@ class _TalkNetModel(nn.Module):
         self.crossV2A = _AttentionLayer(d, config.heads, config.dropout, causal)
         self.selfAV = _AttentionLayer(2 * d, config.heads, config.dropout, causal)
 
-    def encode_visual(self, faces: Tensor) -> Tensor:
-        """(B, T, H, W) in 0–255 → (B, T, d)."""
-        x = ((faces / 255.0 - FACE_MEAN) / FACE_STD).unsqueeze(1)  # (B, 1, T, H, W)
-        x = self.visualFrontend(x).transpose(1, 2)  # (B, C, T)
-        return self.visualConv1D(self.visualTCN(x)).transpose(1, 2)
+    def visual_frames(self, faces: Tensor) -> Tensor:
+        """(B, T, H, W) in 0–255 → per-frame features (B, T, C) of the 3D stem + ResNet-18."""
+        return self.visualFrontend(((faces / 255.0 - FACE_MEAN) / FACE_STD).unsqueeze(1))
 
     def forward(self, mfcc: Tensor, faces: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Fused (B, T, 2d), and the cross-attended audio and visual streams (B, T, d)."""
+        return self.fuse(mfcc, self.visual_frames(faces))
+
+    def fuse(self, mfcc: Tensor, visual_frames: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`forward` from the output of :meth:`visual_frames` (the cacheable frontend)."""
         audio = self.audioEncoder(mfcc)
-        visual = self.encode_visual(faces)
+        visual = self.visualConv1D(self.visualTCN(visual_frames.transpose(1, 2))).transpose(1, 2)
         audio_c = self.crossA2V(src=audio, tar=visual)
         visual_c = self.crossV2A(src=visual, tar=audio)
         both = torch.cat([audio_c, visual_c], dim=2)
@@ -430,6 +444,12 @@ class TalkNet(Backbone):
     lora_targets = (r"model\.(crossA2V|crossV2A|selfAV)\.self_attn",)
     lora_r = 16
     lora_alpha = 16
+    streams = True
+    # The visual frontend is ~94 % of the backbone's cost (full size, CPU); the audio encoder
+    # (~2 %) stays in the trunk: its squeeze-excitation statistics span the context.
+    frontend_inputs = ("faces",)
+    frontend_lead_frames = 4  # the 3D stem's 5-frame temporal kernel
+    frontend_modules = ("model.visualFrontend",)
 
     def __init__(
         self,
@@ -488,7 +508,7 @@ class TalkNet(Backbone):
 
     def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
         """MFCCs of the 16 kHz audio (B, 640·T) and the faces, as :meth:`encode` takes them."""
-        features = mfcc(audio, n_video_frames=faces.shape[1], causal=self.causal)
+        features = mfcc(audio, n_video_frames=faces.shape[1], causal=self.causal, stream_key=(self, "mfcc"))
         return {"mfcc": features, "faces": faces}
 
     def encode(self, mfcc: Tensor, faces: Tensor) -> Tensor:
@@ -496,11 +516,34 @@ class TalkNet(Backbone):
         _check_lengths(mfcc, faces)
         return self.model(mfcc, faces)[0]
 
+    def frontend(self, faces: Tensor) -> dict[str, Tensor]:
+        """The pretrained per-frame visual frontend: ``visual`` (B, T, C)."""
+        return {"visual": self.model.visual_frames(faces)}
+
+    def trunk(self, mfcc: Tensor, visual: Tensor) -> Tensor:
+        """:meth:`encode` from the MFCCs and the :meth:`frontend` output."""
+        _check_lengths(mfcc, visual.unsqueeze(-1))
+        return self.model.fuse(mfcc, visual)[0]
+
     def forward(self, audio_or_mfcc: Tensor, faces: Tensor) -> Tensor:
         """``(mfcc (B, 4T, 13), faces)`` or, as every Backbone, ``(audio (B, S), faces)``."""
         if audio_or_mfcc.dim() == 2:
             return super().forward(audio_or_mfcc, faces)
         return self.encode(audio_or_mfcc, faces)
+
+    def conv_batchnorm_pairs(self) -> Iterator[tuple[str, str]]:
+        """The stem, the ResNet-18's and the audio encoder's convolutions with a BatchNorm right after them."""
+        yield "model.visualFrontend.frontend3D.0", "model.visualFrontend.frontend3D.1"
+        yield "model.visualConv1D.net.0", "model.visualConv1D.net.1"
+        yield "model.audioEncoder.conv1", "model.audioEncoder.bn1"
+        for name, module in self.named_modules():
+            if isinstance(module, _ResNetLayer):
+                yield f"{name}.conv1a", f"{name}.bn1a"
+                yield f"{name}.conv1b", f"{name}.bn1b"
+            elif isinstance(module, _SEBasicBlock):
+                yield f"{name}.conv2", f"{name}.bn2"
+                if module.downsample is not None:
+                    yield f"{name}.downsample.0", f"{name}.downsample.1"
 
     def asd_logits(self, mfcc: Tensor, faces: Tensor) -> Tensor:
         """Active-speaker logits (B, T, 2) from the ``lossAV`` head (class 1 = speaking)."""

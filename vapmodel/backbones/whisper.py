@@ -9,11 +9,16 @@ position table is sliced, as Whisper-Flamingo does), and attention calls its
 Outputs depend on the window length (attention sees the whole window), so window the
 audio identically in training and inference.
 
-Causal mode (``causal=True``) changes three things so that no output at a frame depends on
+Causal mode (``causal=True``) changes these things so that no output at a frame depends on
 later audio: the STFT window ends at its hop instead of being centred on it (zero padding
 on the left, no reflection), the ``max - 8`` floor of the log-mel uses the running maximum
 up to each frame, ``conv1`` is padded on the left only and self-attention is masked.
-``conv2`` (stride 2) already sees only the two input frames each output stands for.
+``conv2`` (stride 2) already sees only the two input frames each output stands for. With a
+context limit (``context_frames`` video frames, set by MM-VAP) the running maximum and the
+attention see only that much past. Absolute positions would make a frame's features
+depend on where its window starts (and end after 30 s), so causal mode adds the same
+position, the table's first row, to every frame: the encoder becomes shift-invariant and
+runs on sequences of any length, incrementally too (see :mod:`.streaming`).
 """
 
 from __future__ import annotations
@@ -29,18 +34,21 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vapmodel.backbones.base import SAMPLE_RATE
-from vapmodel.backbones.causal import CausalConv1d, causal_attention_mask
+from vapmodel.backbones.base import SAMPLE_RATE, SAMPLES_PER_FRAME
+from vapmodel.backbones.causal import CausalConv1d
 from vapmodel.backbones.checkpoints import (
     CheckpointError,
     load_checkpoint,
     load_state_dict_strict,
     sub_state_dict,
 )
+from vapmodel.backbones.streaming import cached_attention, windowed_max, with_history
 
 N_FFT = 400
 HOP_LENGTH = 160  # 100 mel frames per second
 MEL_FRAMES_PER_TOKEN = 2  # conv2 has stride 2: 50 encoder frames per second
+MEL_FRAMES_PER_VIDEO_FRAME = SAMPLES_PER_FRAME // HOP_LENGTH  # 4
+TOKENS_PER_VIDEO_FRAME = MEL_FRAMES_PER_VIDEO_FRAME // MEL_FRAMES_PER_TOKEN  # 2
 
 __all__ = [
     "WHISPER_SIZES",
@@ -115,26 +123,29 @@ class WhisperLogMel(nn.Module):
     log10 power mel spectrogram, floored at (maximum - 8), then (x + 4) / 4. The maximum is
     taken per sample (openai-whisper takes it over the whole batch). Non-causal: centred
     STFT frames with reflection padding, exactly as Whisper; causal: frame m covers
-    samples [160 m - 240, 160 m + 160) and the floor uses the running maximum.
+    samples [160 m - 240, 160 m + 160) and the floor uses the running maximum (of the last
+    ``context_frames`` video frames once a context limit is set).
     """
 
     def __init__(self, n_mels: int = 80, causal: bool = False) -> None:
         super().__init__()
         self.causal = causal
+        self.context_frames: int | None = None
         self.register_buffer("window", torch.hann_window(N_FFT), persistent=False)
         self.register_buffer("filters", _mel_filters(n_mels), persistent=False)
 
     def forward(self, audio: Tensor) -> Tensor:
         audio = audio.float()
         if self.causal:
-            audio = F.pad(audio, (N_FFT - HOP_LENGTH, 0))
+            audio = with_history((self, "audio"), audio, dim=-1, keep=N_FFT - HOP_LENGTH, fill=0.0)
             stft = torch.stft(audio, N_FFT, HOP_LENGTH, window=self.window, center=False, return_complex=True)
         else:
             stft = torch.stft(audio, N_FFT, HOP_LENGTH, window=self.window, return_complex=True)[..., :-1]
         mel = self.filters @ stft.abs().pow(2)
         log_mel = mel.clamp_min(1e-10).log10()
         if self.causal:
-            peak = log_mel.amax(dim=1, keepdim=True).cummax(dim=2).values
+            window = None if self.context_frames is None else self.context_frames * MEL_FRAMES_PER_VIDEO_FRAME
+            peak = windowed_max((self, "peak"), log_mel.amax(dim=1), window).unsqueeze(1)
         else:
             peak = log_mel.amax(dim=(1, 2), keepdim=True)
         return (torch.maximum(log_mel, peak - 8.0) + 4.0) / 4.0
@@ -174,6 +185,15 @@ class MultiHeadAttention(nn.Module):
         attended = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.out(attended.transpose(1, 2).flatten(2))
 
+    def attend_causally(self, x: Tensor, window: int | None, context: Tensor | None = None, queries_per_key: int = 1) -> Tensor:
+        """Causal attention to the last ``window`` frames of ``context`` (default: ``x``
+        itself), ``queries_per_key`` frames of ``x`` per context frame; streaming, over the
+        cached keys and values of the earlier frames too."""
+        source = x if context is None else context
+        q, k, v = (self._split_heads(p) for p in (self.query(x), self.key(source), self.value(source)))
+        attended = cached_attention(self, q, k, v, window, queries_per_key)
+        return self.out(attended.transpose(1, 2).flatten(2))
+
 
 class ResidualAttentionBlock(nn.Module):
     """Pre-LN Whisper encoder block: self-attention and a 4x GELU MLP, both residual."""
@@ -185,8 +205,10 @@ class ResidualAttentionBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.mlp_ln = nn.LayerNorm(width)
 
-    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
-        x = x + self.attn(self.attn_ln(x), mask=mask)
+    def forward(self, x: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
+        """Full attention, or causal attention to the last ``window`` frames (None: all)."""
+        h = self.attn_ln(x)
+        x = x + (self.attn.attend_causally(h, window) if causal else self.attn(h))
         return x + self.mlp(self.mlp_ln(x))
 
 
@@ -197,30 +219,39 @@ class WhisperEncoder(nn.Module):
         super().__init__()
         self.dims = dims
         self.causal = causal
+        self.context_frames: int | None = None  # video frames; attention sees 2 frames per video frame
         self.conv1 = CausalConv1d(dims.n_mels, dims.width, kernel_size=3, padding=1, causal=causal)
-        self.conv2 = nn.Conv1d(dims.width, dims.width, kernel_size=3, stride=2, padding=1)
+        # Causal padding of a stride-2 kernel 3 is Whisper's own (1, 1); the class streams it.
+        self.conv2 = CausalConv1d(dims.width, dims.width, kernel_size=3, stride=2, padding=1, causal=causal)
         self.register_buffer("positional_embedding", sinusoids(dims.n_ctx, dims.width))
         self.blocks = nn.ModuleList(ResidualAttentionBlock(dims.width, dims.heads) for _ in range(dims.layers))
         self.ln_post = nn.LayerNorm(dims.width)
 
     def forward(self, mel: Tensor) -> Tensor:
         x = F.gelu(self.conv2(F.gelu(self.conv1(mel)))).transpose(1, 2)
-        frames = x.shape[1]
+        x = x + self._positions(x.shape[1]).to(x.dtype)
+        window = None
+        if self.causal and self.context_frames is not None:
+            window = self.context_frames * TOKENS_PER_VIDEO_FRAME
+        for block in self.blocks:
+            x = block(x, self.causal, window)
+        return self.ln_post(x)
+
+    def _positions(self, frames: int) -> Tensor:
+        """The position table's first ``frames`` rows; causal: its first row for every frame."""
+        if self.causal:
+            return self.positional_embedding[:1]
         if frames > self.dims.n_ctx:
             raise ValueError(
-                f"{mel.shape[-1]} mel frames give {frames} encoder frames, more than Whisper's "
+                f"{frames * MEL_FRAMES_PER_TOKEN} mel frames give {frames} encoder frames, more than Whisper's "
                 f"{self.dims.n_ctx} positions (30 s); encode shorter windows"
             )
-        x = x + self.positional_embedding[:frames].to(x.dtype)
-        mask = ~causal_attention_mask(frames, device=x.device) if self.causal else None
-        for block in self.blocks:
-            x = block(x, mask)
-        return self.ln_post(x)
+        return self.positional_embedding[:frames]
 
 
 # --- loading ---------------------------------------------------------------------------
 
-# Hugging Face transformers' encoder names -> openai-whisper's (reference.md §5).
+# Hugging Face transformers' encoder names -> openai-whisper's (../shared/docs/reference.md §5).
 _HF_TO_OPENAI = (
     (r"^embed_positions\.weight$", "positional_embedding"),
     (r"^layers\.(\d+)\.self_attn\.q_proj\.", r"blocks.\1.attn.query."),

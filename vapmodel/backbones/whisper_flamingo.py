@@ -17,7 +17,9 @@ weights of decoder block i. There they were trained with text queries, here the 
 are audio frames: a starting point, not a trained fusion.
 
 Causal mode: every part is causal (see whisper.py and avhubert.py); audio frame i attends
-only to video frames <= i // 2, i.e. up to the video frame it belongs to.
+only to video frames <= i // 2, i.e. up to the video frame it belongs to, and to the last
+``context_frames`` of them once MM-VAP sets a context limit. Every part runs incrementally
+too (see :mod:`.streaming`).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from vapdata.faces.crop import DEFAULT_CROP, mouth_roi
 from vapmodel.backbones.avhubert import (
     AVHUBERT_SIZES,
     MOUTH_ROI,
@@ -42,7 +45,7 @@ from vapmodel.backbones.avhubert import (
 from vapmodel.backbones.base import SAMPLES_PER_FRAME, Backbone
 from vapmodel.backbones.checkpoints import load_checkpoint, load_state_dict_strict
 from vapmodel.backbones.whisper import (
-    MEL_FRAMES_PER_TOKEN,
+    TOKENS_PER_VIDEO_FRAME,
     WHISPER_SIZES,
     MultiHeadAttention,
     WhisperDims,
@@ -70,7 +73,7 @@ class WhisperFlamingoConfig:
     fusion_layers: int = 2
     dim: int = 256
     causal: bool = True
-    mouth_roi: tuple[float, float, float] = MOUTH_ROI  # mouth region in the face crops
+    mouth_roi: tuple[float, float, float] = MOUTH_ROI  # mouth region in the face crops (their preset's)
 
     @classmethod
     def from_sizes(cls, whisper: str = "small", avhubert: str = "large", **kwargs) -> WhisperFlamingoConfig:
@@ -106,8 +109,15 @@ class GatedCrossAttentionBlock(nn.Module):
         self.ff = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.ff_gate = nn.Parameter(torch.zeros(1))
 
-    def forward(self, x: Tensor, video: Tensor, mask: Tensor | None = None) -> Tensor:
-        x = x + self.attn_gate.tanh() * self.gated_x_attn(self.gated_x_attn_ln(x), video, mask)
+    def forward(self, x: Tensor, video: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
+        """Audio frames x (B, 2T, width) attend to video (B, T, width): all of it, or (causal)
+        the last ``window`` video frames up to their own."""
+        h = self.gated_x_attn_ln(x)
+        if causal:
+            attended = self.gated_x_attn.attend_causally(h, window, video, TOKENS_PER_VIDEO_FRAME)
+        else:
+            attended = self.gated_x_attn(h, video)
+        x = x + self.attn_gate.tanh() * attended
         return x + self.ff_gate.tanh() * self.ff(self.ff_ln(x))
 
 
@@ -121,12 +131,6 @@ class VideoProjection(nn.Module):
 
     def forward(self, video: Tensor) -> Tensor:
         return self.scalar * self.proj(video)
-
-
-def audio_to_video_mask(audio_frames: int, video_frames: int, device: torch.device) -> Tensor:
-    """(audio_frames, video_frames) bool, True where 50 Hz frame i may see video frame j <= i // 2."""
-    own_frame = torch.arange(audio_frames, device=device) // MEL_FRAMES_PER_TOKEN
-    return torch.arange(video_frames, device=device)[None, :] <= own_frame[:, None]
 
 
 class WhisperFlamingo(Backbone):
@@ -143,6 +147,12 @@ class WhisperFlamingo(Backbone):
     lora_r = 32
     lora_alpha = 64
     new_modules = ("video_projection", "fusion", "out_proj")
+    streams = True
+    # AV-HuBERT's lip ResNet is the cacheable frontend; Whisper's stem stays in the trunk
+    # (its log-mel floor follows a running maximum).
+    frontend_inputs = ("mouths",)
+    frontend_lead_frames = 4  # the 3D stem's 5-frame temporal kernel
+    frontend_modules = ("video.feature_extractor_video",)
 
     def __init__(self, config: WhisperFlamingoConfig | None = None) -> None:
         super().__init__()
@@ -150,6 +160,7 @@ class WhisperFlamingo(Backbone):
         self.config = config
         self.dim = config.dim
         self.causal = config.causal
+        self.context_frames: int | None = None  # of the fusion's attention to the video
         width = config.whisper.width
         self.log_mel = WhisperLogMel(config.whisper.n_mels, causal=config.causal)
         self.audio = WhisperEncoder(config.whisper, causal=config.causal)
@@ -172,15 +183,22 @@ class WhisperFlamingo(Backbone):
 
     def encode(self, mel: Tensor, mouths: Tensor) -> Tensor:
         """(B, T, dim) at 25 Hz from :meth:`features`."""
-        batch, frames = mouths.shape[:2]
+        return self.trunk(mel, **self.frontend(mouths))
+
+    def frontend(self, mouths: Tensor) -> dict[str, Tensor]:
+        """The pretrained per-frame lip frontend: ``video`` (B, T, C)."""
+        return {"video": self.video.feature_extractor_video(mouths)}
+
+    def trunk(self, mel: Tensor, video: Tensor) -> Tensor:
+        """:meth:`encode` from the log-mel and the :meth:`frontend` output."""
+        batch, frames = video.shape[:2]
         audio = self.audio(mel)  # (B, 2T, width) at 50 Hz
-        if audio.shape[1] != MEL_FRAMES_PER_TOKEN * frames:
+        if audio.shape[1] != TOKENS_PER_VIDEO_FRAME * frames:
             raise ValueError(f"{mel.shape[-1]} mel frames do not match {frames} video frames (4 per frame)")
-        video = self.video_projection(self.video(mouths))  # (B, T, width)
-        mask = audio_to_video_mask(audio.shape[1], frames, audio.device) if self.causal else None
+        video = self.video_projection(self.video.encode_frames(video))  # (B, T, width)
         for block in self.fusion:
-            audio = block(audio, video, mask)
-        pooled = audio.view(batch, frames, MEL_FRAMES_PER_TOKEN, -1).mean(dim=2)
+            audio = block(audio, video, self.causal, self.context_frames)
+        pooled = audio.view(batch, frames, TOKENS_PER_VIDEO_FRAME, -1).mean(dim=2)
         return self.out_proj(pooled)
 
     @classmethod
@@ -194,6 +212,7 @@ class WhisperFlamingo(Backbone):
         fusion_layers: int = 2,
         dim: int = 256,
         causal: bool = True,
+        mouth_roi: tuple[float, float, float] = MOUTH_ROI,
     ) -> WhisperFlamingo:
         """Build with official weights, every part loaded strictly.
 
@@ -216,7 +235,8 @@ class WhisperFlamingo(Backbone):
         video_weights = avhubert_weights(video_checkpoint) if video_checkpoint is not None else None
         video_dims = avhubert_dims_from_weights(video_weights) if video_weights is not None else AVHUBERT_SIZES["large"]
         config = WhisperFlamingoConfig(
-            whisper=audio.dims, avhubert=video_dims, fusion_layers=fusion_layers, dim=dim, causal=causal
+            whisper=audio.dims, avhubert=video_dims, fusion_layers=fusion_layers, dim=dim, causal=causal,
+            mouth_roi=mouth_roi,
         )
         model = cls(config)
         model.audio = audio
@@ -259,16 +279,19 @@ def build_whisper_flamingo(
     whisper_checkpoint: str | None = None,
     avhubert_checkpoint: str | None = None,
     flamingo_checkpoint: str | None = None,
+    crop: str = DEFAULT_CROP,
 ) -> WhisperFlamingo:
     """The backbone from config options (``backbone.options`` of a run config).
 
     ``size="tiny"``: the random test-sized network. Otherwise Whisper ``whisper_size``
     (default "small") + AV-HuBERT ``avhubert_size``; with checkpoints (see
     :meth:`WhisperFlamingo.from_pretrained`) the sizes come from the files and
-    ``whisper_size``, if given, is checked against them.
+    ``whisper_size``, if given, is checked against them. ``crop``: the crop preset the
+    shards were built with (``vapdata build --crop``), which places the mouth region.
     """
+    roi = mouth_roi(crop)
     if size == "tiny":
-        return WhisperFlamingo(replace(WhisperFlamingoConfig.tiny(causal), dim=dim))
+        return WhisperFlamingo(replace(WhisperFlamingoConfig.tiny(causal), dim=dim, mouth_roi=roi))
     if whisper_checkpoint or avhubert_checkpoint or flamingo_checkpoint:
         return WhisperFlamingo.from_pretrained(
             whisper=whisper_checkpoint,
@@ -278,8 +301,9 @@ def build_whisper_flamingo(
             fusion_layers=fusion_layers,
             dim=dim,
             causal=causal,
+            mouth_roi=roi,
         )
     config = WhisperFlamingoConfig.from_sizes(
-        whisper_size or "small", avhubert_size, fusion_layers=fusion_layers, dim=dim, causal=causal
+        whisper_size or "small", avhubert_size, fusion_layers=fusion_layers, dim=dim, causal=causal, mouth_roi=roi
     )
     return WhisperFlamingo(config)

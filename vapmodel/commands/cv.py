@@ -1,5 +1,7 @@
 """`vapmodel cv --shards DIR --folds 4 [--backbone B] [--config FILE] [--set k=v] --out CVDIR`.
 
+`--backbone`, `--config` and `--set` combine as in `vapmodel train`.
+
 Trains and evaluates every fold of splits.json (make it with `vapdata splits --folds 4`)
 and writes CVDIR/cv.json and CVDIR/cv.md: mean ± std per event and per language.
 Resumable: run it again after an interruption and it continues with the unfinished fold.
@@ -11,40 +13,40 @@ import argparse
 from pathlib import Path
 
 from vapdata.cliutil import CommandError, existing_dir, positive_int
-from vapmodel.commands.train import BACKBONES, check_shards
+from vapmodel.commands.train import add_config_arguments, check_shards, load_run_config
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", type=existing_dir, required=True, help="shard directory with splits.json")
     parser.add_argument("--folds", type=positive_int, default=4, help="number of folds to run (paper: 4)")
-    parser.add_argument("--backbone", choices=BACKBONES, default=None)
-    parser.add_argument("--config", default=None, help="packaged config name or YAML file; None: talknet")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_config_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("runs/cv"), help="folder for fold_K runs and the tables")
     parser.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     from vapdata.splits import SplitError, load_splits
-    from vapmodel.config import ConfigError, load_config
+    from vapmodel.config import ConfigError
 
     check_shards(args.shards)
-    overrides = [*args.overrides, *([f"backbone.name={args.backbone}"] if args.backbone else [])]
+    config = load_run_config(args, args.config)
     try:
-        config = load_config(args.config, overrides)
         available = load_splits(args.shards)["n_folds"]
-    except (ConfigError, SplitError) as error:
+    except SplitError as error:
         raise CommandError(str(error)) from None
     if args.folds > available:
         raise CommandError(
             f"splits.json has {available} fold(s), {args.folds} requested: "
             f"run `vapdata splits --shards {args.shards} --folds {args.folds}`"
         )
+    from vapdata.shards import ShardFormatError
+    from vapmodel.backbones.checkpoints import CheckpointError
     from vapmodel.cv import cross_validate
+    from vapmodel.runs import RunError, SelectionError
 
     try:
         cross_validate(config, args.shards, args.out, args.folds, progress=not args.no_progress)
-    except (SplitError, FileNotFoundError, ValueError) as error:
+    except (SplitError, SelectionError, RunError, ConfigError, ShardFormatError, CheckpointError) as error:
         raise CommandError(str(error)) from None
     print((args.out / "cv.md").read_text())
     print(f"cross-validation: {args.out / 'cv.json'} and {args.out / 'cv.md'}")

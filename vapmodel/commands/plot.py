@@ -1,7 +1,7 @@
 """`vapmodel plot --checkpoint RUN --shards DIR --session S [--start T --seconds N] --out PNG`.
 
-Both speakers' VA, p_now and p_future of one session over time (causal sliding
-inference, as `vapmodel evaluate` runs it), with the turn-taking events marked.
+Both speakers' VA, p_now and p_future of one session over time (inference as
+`vapmodel evaluate` runs it), with the turn-taking events marked.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import argparse
 from pathlib import Path
 
 from vapdata.cliutil import CommandError, existing_dir, positive_float
+from vapdata.constants import INDEX_NAME
 
 EVENT_COLOURS = {"shift": "tab:green", "hold": "tab:red", "pred_shift": "tab:olive", "pred_hold": "tab:pink",
                  "long": "tab:cyan", "backchannel": "tab:purple", "pred_backchannel": "tab:orange"}  # fmt: skip
@@ -26,20 +27,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from vapdata.events import extract_events
     from vapdata.index import read_index
-    from vapdata.shards import iter_shard_chunks
-    from vapmodel.evaluate import predict_session
-    from vapmodel.events import extract_events
-    from vapmodel.train import eval_step_frames, load_run
+    from vapmodel.commands.train import check_shards
+    from vapmodel.evaluate import session_outputs
+    from vapmodel.runs import RunError, load_run
 
+    check_shards(args.shards, need_splits=False)
     entry = next((e for e in read_index(args.shards) if e.id == args.session), None)
     if entry is None:
-        raise CommandError(f"session {args.session!r} is not in {args.shards}/index.jsonl; see `vapdata inspect`")
-    model, config, _ = load_run(args.checkpoint, args.weights)
+        raise CommandError(f"session {args.session!r} is not in {args.shards}/{INDEX_NAME}; see `vapdata inspect`")
+    try:
+        model, config, _ = load_run(args.checkpoint, args.weights)
+    except RunError as error:
+        raise CommandError(str(error)) from None
     hz = config.data.frame_hz
-    chunks = iter_shard_chunks([args.shards / s.name for s in entry.shards])
-    output = predict_session(model, chunks, int(round(config.data.context_s * hz)), eval_step_frames(config),
-                             config.eval.batch_size)  # fmt: skip
+    output = next(session_outputs(model, config, args.shards, [entry], progress=False))
     events = extract_events(output.va, hz)
     out = args.out or args.checkpoint / f"plot_{entry.id.replace('/', '-')}.png"
     draw(output, events, hz, args.start, args.seconds, out, causal=model.causal)
@@ -54,6 +57,8 @@ def draw(output, events, hz: int, start_s: float, seconds: float, out: Path, cau
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+
+    from vapmodel.reports import write_png
 
     lo = max(0, int(start_s * hz))
     hi = min(len(output.va), int((start_s + seconds) * hz))
@@ -77,9 +82,4 @@ def draw(output, events, hz: int, start_s: float, seconds: float, out: Path, cau
         ax.legend(loc="upper right", fontsize=7, ncol=4)
     axes[0].set_title(f"{output.session} ({'causal' if causal else 'non-causal'} model)")
     axes[-1].set_xlabel("time (s)")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    tmp.replace(out)
+    write_png(fig, out)

@@ -2,6 +2,8 @@
 
 Defaults: fold 0 of DIR/splits.json and the paper's TalkNet config (LoRA r = alpha = 16);
 `--config tiny` gives a seconds-per-epoch CPU model for trying the toolkit out.
+`--backbone NAME` starts from that backbone's packaged config (its options, LoRA r/alpha,
+batch size); `--config` and `--set` still override it.
 `--resume RUN` continues a run from its last checkpoint with its own config.
 Multi-GPU: `torchrun --nproc_per_node N -m vapmodel.cli train ...`.
 """
@@ -12,22 +14,40 @@ import argparse
 from pathlib import Path
 
 from vapdata.cliutil import CommandError, comma_list, existing_dir, non_negative_int
-
-BACKBONES = ("talknet", "whisper_flamingo", "cpc_resnet")
+from vapdata.constants import INDEX_NAME, SPLITS_NAME
+from vapmodel.backbone_names import BACKBONES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", type=existing_dir, help="shard directory of `vapdata build` (with splits.json)")
     parser.add_argument("--out", type=Path, default=Path("runs/mmvap"), help="run directory to create")
     parser.add_argument("--fold", type=non_negative_int, default=None, help="fold of splits.json; None: the config's data.fold (0)")
-    parser.add_argument("--backbone", choices=BACKBONES, default=None, help="backbone; None: the config's backbone.name")
-    parser.add_argument("--config", default=None, help="packaged config name (tiny, talknet, whisper_flamingo_small, cpc_resnet) or YAML file; None: talknet, the paper's setting")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
+    add_config_arguments(parser)
     parser.add_argument("--corpus", type=comma_list, default=None, help="train on these corpora only, e.g. noxi,noxij")
     parser.add_argument("--languages", type=comma_list, default=None, help="train on these languages only, e.g. en,de,fr")
     parser.add_argument("--resume", type=existing_dir, default=None, metavar="RUN", help="continue this run directory")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """--backbone, --config and --set, shared by train and cv."""
+    parser.add_argument("--backbone", choices=BACKBONES, default=None,
+                        help="start from this backbone's packaged config (options, LoRA r/alpha, batch size)")
+    parser.add_argument("--config", default=None,
+                        help="packaged config name (tiny, talknet, whisper_flamingo_small, cpc_resnet, paper_*) "
+                             "or YAML file, applied over --backbone's; None: talknet, or --backbone's")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
+
+
+def load_run_config(args: argparse.Namespace, source: str | Path | None, extra: list[str] = ()):
+    """The config of --config/--backbone/--set (plus ``extra`` overrides), or a one-line error."""
+    from vapmodel.config import ConfigError, load_config
+
+    try:
+        return load_config(source, [*args.overrides, *extra], backbone=args.backbone)
+    except ConfigError as error:
+        raise CommandError(str(error)) from None
 
 
 def selection_overrides(args: argparse.Namespace) -> list[str]:
@@ -35,8 +55,6 @@ def selection_overrides(args: argparse.Namespace) -> list[str]:
     extra = []
     if args.fold is not None:
         extra.append(f"data.fold={args.fold}")
-    if args.backbone is not None:
-        extra.append(f"backbone.name={args.backbone}")
     if args.corpus is not None:
         extra.append(f"data.corpora=[{','.join(args.corpus)}]")
     if args.languages is not None:
@@ -44,45 +62,51 @@ def selection_overrides(args: argparse.Namespace) -> list[str]:
     return extra
 
 
-def check_shards(shards: Path) -> None:
-    if not (shards / "index.jsonl").is_file():
-        raise CommandError(f"{shards} has no index.jsonl: build shards first with `vapdata build`")
-    if not (shards / "splits.json").is_file():
-        raise CommandError(f"{shards} has no splits.json: run `vapdata splits --shards {shards}` first")
+def check_shards(shards: Path, need_splits: bool = True) -> None:
+    """A one-line error unless ``shards`` holds an index (and, when needed, splits.json)."""
+    if not (shards / INDEX_NAME).is_file():
+        raise CommandError(f"{shards} has no {INDEX_NAME}: build shards first with `vapdata build`")
+    if need_splits and not (shards / SPLITS_NAME).is_file():
+        raise CommandError(f"{shards} has no {SPLITS_NAME}: run `vapdata splits --shards {shards}` first")
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapmodel.config import ConfigError, load_config
+    from vapmodel.config import ConfigError
 
     if args.resume is not None:
         config_source, run_dir = args.resume / "config.yaml", args.resume
         if not config_source.is_file():
             raise CommandError(f"{args.resume} is not a run directory (no config.yaml)")
+        if args.backbone or args.config:
+            raise CommandError("--resume continues a run with its own config.yaml: drop --backbone/--config")
     else:
         config_source, run_dir = args.config, args.out
-    try:
-        config = load_config(config_source, [*args.overrides, *selection_overrides(args)])
-    except ConfigError as error:
-        raise CommandError(str(error)) from None
+    config = load_run_config(args, config_source, selection_overrides(args))
     shards = args.shards or (_recorded_shards(run_dir) if args.resume else None)
     if shards is None:
         raise CommandError("--shards DIR is required (the output folder of `vapdata build`)")
     check_shards(shards)
     if args.resume is None and (run_dir / "config.yaml").exists():
         raise CommandError(f"{run_dir} already holds a run: pass --resume {run_dir} or choose another --out")
+    from vapdata.shards import ShardFormatError
     from vapdata.splits import SplitError
-    from vapmodel.train import SelectionError, train
+    from vapmodel.backbones.checkpoints import CheckpointError
+    from vapmodel.runs import RunError, SelectionError
+    from vapmodel.train import train
 
     try:
         train(config, shards, run_dir, resume=args.resume is not None, progress=not args.no_progress)
-    except (SplitError, SelectionError, FileNotFoundError) as error:
+    except (SplitError, SelectionError, RunError, ConfigError, ShardFormatError, CheckpointError) as error:
         raise CommandError(str(error)) from None
     print(f"run: {run_dir} (best.safetensors, last.safetensors, config.yaml, logs/)")
     return 0
 
 
 def _recorded_shards(run_dir: Path) -> Path | None:
+    """The shard directory a run was trained on (from its run.json), if recorded."""
     import json
 
-    info = run_dir / "run.json"
+    from vapmodel.runs import INFO_FILE
+
+    info = run_dir / INFO_FILE
     return Path(json.loads(info.read_text())["shards"]) if info.is_file() else None

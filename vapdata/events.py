@@ -4,8 +4,9 @@ Extraction is deterministic and runs once per session on the full VA (N, 2): shi
 holds, long onsets, shift/hold prediction regions, backchannels, backchannel prediction
 regions and the regions that backchannel negatives are drawn from. Random balancing and
 negative sampling are separate, seeded steps. Definitions: ``docs/objective-and-events.md``
-(reference.md §2); the reference code's output on real NoXi VA (``fixtures/noxi_va``) is
-the tie-breaker and the tests match it exactly.
+(``../shared/docs/reference.md`` §2); the reference code's output on real NoXi VA
+(``../shared/fixtures/noxi_va``) is the tie-breaker and the tests match it exactly. Numpy
+only: dataset tools (``vapdata inspect``) count events without loading torch.
 
 Every region is a ``(start, end_exclusive, speaker)`` tuple of frames; the speaker is the
 next speaker (shift/hold/long/prediction), the backchanneler, or the listener (negatives).
@@ -18,9 +19,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from vapmodel.objective import (
+from vapdata.dialog import (
     DEFAULT_BIN_TIMES,
-    DEFAULT_FRAME_HZ,
     STATE_BOTH,
     STATE_ONLY_A,
     STATE_ONLY_B,
@@ -31,7 +31,8 @@ from vapmodel.objective import (
 
 Region = tuple[int, int, int]
 Events = dict[str, list[Region]]
-SAMPLE_TYPES = ("shift_hold", "short_long", "shift_prediction", "backchannel_prediction")
+# The scored event types, in report order (keys of event_samples)
+EVENT_TYPES = ("shift_hold", "short_long", "shift_prediction", "backchannel_prediction")
 NEGATIVE_WINDOWS_KEY = "bc_negative"  # sampled BC-pred negatives, added by balance_events
 
 EVENT_KEYS = (
@@ -330,7 +331,7 @@ def default_max_frame(n_frames: int, frame_hz: float) -> int:
 
 def extract_events(
     va: np.ndarray,
-    frame_hz: float = DEFAULT_FRAME_HZ,
+    frame_hz: float,
     max_frame: int | None = None,
     config: EventConfig | None = None,
 ) -> Events:
@@ -386,7 +387,7 @@ def subsample(regions: list[Region], n: int, rng: np.random.Generator) -> list[R
 def balance_events(
     events: Events,
     seed: int,
-    frame_hz: float = DEFAULT_FRAME_HZ,
+    frame_hz: float,
     config: EventConfig | None = None,
     n_negatives: int | None = None,
 ) -> Events:
@@ -455,7 +456,7 @@ def event_samples(
     events: Events,
     p_now: np.ndarray,
     p_future: np.ndarray,
-    frame_hz: float = DEFAULT_FRAME_HZ,
+    frame_hz: float,
     config: EventConfig | None = None,
     seed: int = 0,
 ) -> dict[str, EventSamples]:
@@ -493,7 +494,7 @@ def event_samples(
 # --- session statistics for dataset cards -------------------------------------------------
 
 
-def floor_transfer_offsets(va: np.ndarray, frame_hz: float = DEFAULT_FRAME_HZ) -> np.ndarray:
+def floor_transfer_offsets(va: np.ndarray, frame_hz: float) -> np.ndarray:
     """Seconds from one speaker's end to the other's start at each direct speaker change.
 
     Changes onlyX → silence → onlyY give gaps (positive), onlyX → both → onlyY overlaps
@@ -511,7 +512,7 @@ def floor_transfer_offsets(va: np.ndarray, frame_hz: float = DEFAULT_FRAME_HZ) -
 
 def session_stats(
     va: np.ndarray,
-    frame_hz: float = DEFAULT_FRAME_HZ,
+    frame_hz: float,
     config: EventConfig | None = None,
     max_frame: int | None = None,
 ) -> dict:

@@ -1,0 +1,253 @@
+"""StreamingPredictor: frame-by-frame outputs equal one whole-session pass, bounded memory, refusals."""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+import torch
+from helpers import FrameConvBackbone
+
+from vapdata.constants import BUILD_CONFIG_NAME, NO_FACE_GREY, SAMPLES_PER_FRAME
+from vapdata.faces import FaceDetector, LiveFaceTracker, register_detector
+from vapmodel.config import ModelConfig, load_config
+from vapmodel.model import MMVAP, build_model
+from vapmodel.objective import p_now_p_future
+from vapmodel.runs import save_weights, write_run_files
+from vapmodel.stream import StreamingError, StreamingPredictor
+
+SESSION_FRAMES = 1500  # one minute at 25 fps
+STEPPED_FRAMES = 60  # frames fed one at a time through step(); the rest through steps()
+
+
+def tiny_model(name: str, *overrides: str) -> MMVAP:
+    """A tiny causal MM-VAP with a 2 s context limit (so an hour-long stream is 30 limits)."""
+    torch.manual_seed(0)
+    config = load_config("tiny", [f"backbone.name={name}", "model.context_limit_s=2.0", *overrides])
+    return build_model(config).eval()
+
+
+def session(frames: int, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Audio (2, 640·T), faces (2, T, 112, 112) and a face-present mask (2, T) with gaps."""
+    gen = torch.Generator().manual_seed(seed)
+    audio = (torch.rand(2, frames * SAMPLES_PER_FRAME, generator=gen) * 2 - 1) * 0.5
+    faces = torch.randint(0, 256, (2, frames, 112, 112), generator=gen, dtype=torch.uint8)
+    mask = torch.ones(2, frames, dtype=torch.bool)
+    mask[0, frames // 3 : frames // 3 + 40] = False
+    mask[1, frames // 2 :: 7] = False
+    return audio, faces, mask
+
+
+def whole_session(model: MMVAP, audio, faces, mask) -> dict[str, np.ndarray]:
+    """model.predict over the whole session in one pass (absent faces mid-grey)."""
+    faces = torch.where(mask[..., None, None], faces, torch.full_like(faces, NO_FACE_GREY))
+    with torch.no_grad():
+        out = model.predict(audio[None], faces[None])
+    p_now, p_future = p_now_p_future(out.vap_logits[0].softmax(-1))
+    return {"p_now": p_now.numpy(), "p_future": p_future.numpy(), "va": out.va_logits[0].sigmoid().numpy()}
+
+
+def streamed(predictor: StreamingPredictor, audio, faces, mask, chunks=(1, 7, 25, 50)) -> dict[str, np.ndarray]:
+    """The first STEPPED_FRAMES frames through step(), the rest through steps() in varied chunks."""
+    rows: dict[str, list[np.ndarray]] = {"p_now": [], "p_future": [], "va": []}
+    for t in range(STEPPED_FRAMES):
+        out = predictor.step(audio[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME], faces[:, t], mask[:, t])
+        assert out.frame == t and out.p_now.shape == (2,)
+        for key in rows:
+            rows[key].append(getattr(out, key)[None])
+    t, index = STEPPED_FRAMES, 0
+    while t < audio.shape[1] // SAMPLES_PER_FRAME:
+        n = chunks[index % len(chunks)]
+        out = predictor.steps(audio[:, t * SAMPLES_PER_FRAME : (t + n) * SAMPLES_PER_FRAME], faces[:, t : t + n],
+                              mask[:, t : t + n])
+        assert out.frame == t
+        for key in rows:
+            rows[key].append(getattr(out, key))
+        t, index = t + out.p_now.shape[0], index + 1
+    return {key: np.concatenate(value) for key, value in rows.items()}
+
+
+@pytest.mark.parametrize("name", ["talknet", "whisper_flamingo", "cpc_resnet"])
+def test_stream_equals_whole_session_predict(name: str) -> None:
+    model = tiny_model(name)
+    audio, faces, mask = session(SESSION_FRAMES)
+    expected = whole_session(model, audio, faces, mask)
+    got = streamed(StreamingPredictor(model), audio, faces, mask)
+    for key in expected:
+        assert got[key].shape == expected[key].shape == (SESSION_FRAMES, 2)
+        np.testing.assert_allclose(got[key], expected[key], atol=1e-4, rtol=0, err_msg=key)
+
+
+def test_stream_memory_is_bounded_by_the_context_limit_not_the_stream_length() -> None:
+    audio, faces, _ = session(150)
+    sizes = {}
+    for limit in ("0.4", "1.2"):  # 10 and 30 frames
+        predictor = StreamingPredictor(tiny_model("talknet", f"model.context_limit_s={limit}"))
+        sizes[limit] = []
+        for t in range(150):
+            predictor.step(audio[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME], faces[:, t])
+            sizes[limit].append(predictor.state_bytes())
+    assert sizes["0.4"][10] == sizes["0.4"][60] == sizes["0.4"][149]  # 15 context limits: flat
+    assert sizes["1.2"][30] == sizes["1.2"][149]
+    assert sizes["0.4"][149] < sizes["1.2"][149]  # what is kept scales with the limit
+
+
+def test_reset_starts_the_stream_again() -> None:
+    predictor = StreamingPredictor(tiny_model("talknet"))
+    audio, faces, _ = session(8)
+    first = [predictor.step(audio[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME], faces[:, t]) for t in range(8)]
+    predictor.reset()
+    again = predictor.step(audio[:, :SAMPLES_PER_FRAME], faces[:, 0])
+    assert again.frame == 0 and predictor.frame == 1
+    np.testing.assert_array_equal(again.p_now, first[0].p_now)
+
+
+def test_absent_faces_are_fed_mid_grey_and_reported() -> None:
+    predictor = StreamingPredictor(tiny_model("talknet"))
+    grey = StreamingPredictor(predictor.model)
+    audio, faces, _ = session(3)
+    for t in range(3):
+        frame_audio = audio[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME]
+        masked = predictor.step(frame_audio, faces[:, t], mask=np.array([True, False]))
+        blanked = faces[:, t].clone()
+        blanked[1] = NO_FACE_GREY
+        reference = grey.step(frame_audio, blanked)
+        np.testing.assert_array_equal(masked.mask, [True, False])
+        np.testing.assert_allclose(masked.p_now, reference.p_now, atol=1e-6)
+    assert not predictor.step(audio[:, :SAMPLES_PER_FRAME]).mask.any()  # faces=None: no face
+
+
+def test_properties_and_bad_frames() -> None:
+    predictor = StreamingPredictor(tiny_model("talknet"))
+    assert predictor.frame_hz == 25 and predictor.context_frames == 50
+    with pytest.raises(StreamingError, match=r"audio must be \(2, 640\)"):
+        predictor.step(np.zeros((2, 320), np.float32))
+    with pytest.raises(StreamingError, match=r"faces must be \(2, 112, 112\) uint8"):
+        predictor.step(np.zeros((2, 640), np.float32), np.zeros((2, 112, 112), np.float32))
+
+
+def test_non_causal_and_non_incremental_models_are_refused() -> None:
+    with pytest.raises(StreamingError, match="not causal"):
+        StreamingPredictor(tiny_model("talknet", "model.causal=false"))
+    model = MMVAP(FrameConvBackbone(), ModelConfig(dim=16, layers=1, heads=2))
+    with pytest.raises(StreamingError, match="no incremental form"):
+        StreamingPredictor(model)
+
+
+def test_lora_model_streams_merged_and_leaves_the_model_unchanged() -> None:
+    model = tiny_model("talknet", "model.finetune=lora")
+    for name, parameter in model.named_parameters():
+        if "lora_B" in name:
+            torch.nn.init.normal_(parameter, std=0.5)  # make the adapters matter
+    audio, faces, mask = session(30)
+    expected = whole_session(model, audio, faces, mask)
+    predictor = StreamingPredictor(model)
+    assert predictor.model is not model
+    got = predictor.steps(audio, faces, mask)
+    np.testing.assert_allclose(got.p_now, expected["p_now"], atol=1e-4, rtol=0)
+    assert any("lora_" in name for name, _ in model.named_parameters())
+
+
+def test_prepared_model_folds_batchnorms_with_the_same_outputs_and_leaves_the_model_unchanged() -> None:
+    model = tiny_model("talknet")
+    gen = torch.Generator().manual_seed(3)
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for norm in norms:  # statistics far from the initial ones, so that folding them matters
+        norm.running_mean.copy_(torch.randn(norm.running_mean.shape, generator=gen))
+        norm.running_var.copy_(torch.rand(norm.running_var.shape, generator=gen) + 0.5)
+    audio, faces, mask = session(30)
+    expected = whole_session(model, audio, faces, mask)
+    prepared = StreamingPredictor(model).model
+    assert prepared is not model and StreamingPredictor(prepared).model is prepared
+    left = [m for m in prepared.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    assert 0 < len(left) < len(norms)  # those after a sum or an activation stay
+    assert sum(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()) == len(norms)
+    got = whole_session(prepared, audio, faces, mask)
+    for key in expected:
+        np.testing.assert_allclose(got[key], expected[key], atol=1e-5, rtol=0)
+
+
+class CentreFaceDetector(FaceDetector):
+    """Test detector: one face box in the frame centre, half the frame high, on every frame."""
+
+    name = "centre"
+
+    def detect(self, frame: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
+        height, width = frame.shape
+        side = height / 2
+        return np.array([[width / 2 - side / 2, height / 4, width / 2 + side / 2, 3 * height / 4, 1.0]], np.float32)
+
+    def _detect(self, small, sizes):
+        raise AssertionError("not reached: detect() is overridden")
+
+
+BUILD_CONFIG = {"config": {"detector": "centre", "crop": "talknet"}}
+
+
+def camera_frames(n: int) -> list[np.ndarray]:
+    gen = np.random.default_rng(4)
+    return [gen.integers(0, 256, (180, 320, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def test_step_frames_tracks_faces_like_the_build_and_takes_no_camera():
+    register_detector("centre", CentreFaceDetector)
+    predictor = StreamingPredictor(tiny_model("talknet"), BUILD_CONFIG)
+    reference = predictor.new_stream()
+    trackers = [LiveFaceTracker.from_build_config(BUILD_CONFIG) for _ in range(2)]
+    audio, _, _ = session(4)
+    for t, frame in enumerate(camera_frames(4)):
+        frame_audio = audio[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME]
+        out = predictor.step_frames(frame_audio, (frame, None if t == 2 else frame))
+        crop_a, present_a, box_a = trackers[0].update(frame)
+        crops, mask = np.stack([crop_a, crop_a]), np.array([present_a, t != 2])
+        if t != 2:
+            trackers[1].update(frame)
+        expected = reference.step(frame_audio, crops, mask)
+        np.testing.assert_array_equal(out.mask, mask)
+        np.testing.assert_array_equal(out.boxes[0], box_a)
+        assert np.isnan(out.boxes[1]).all() == (t == 2)
+        np.testing.assert_allclose(out.p_now, expected.p_now, atol=1e-6)
+    assert out.mask[0]  # the detector's face was found and used
+
+
+def test_step_frames_needs_the_build_config(tmp_path):
+    predictor = StreamingPredictor(tiny_model("talknet"))
+    with pytest.raises(StreamingError, match="no build config"):
+        predictor.step_frames(np.zeros((2, SAMPLES_PER_FRAME), np.float32), camera_frames(2))
+
+
+def test_from_run_loads_weights_and_the_build_config_beside_the_run(tmp_path):
+    register_detector("centre", CentreFaceDetector)
+    model = tiny_model("talknet")
+    config = load_config("tiny", ["backbone.name=talknet", "model.context_limit_s=2.0"])
+    write_run_files(tmp_path, config, {"shards": str(tmp_path / "absent"), "causal": True})
+    save_weights(model, tmp_path / "best.safetensors")
+    (tmp_path / BUILD_CONFIG_NAME).write_text(json.dumps(BUILD_CONFIG))
+    predictor = StreamingPredictor.from_run(tmp_path)
+    assert predictor.build_config == BUILD_CONFIG
+    audio, faces, _ = session(3)
+    direct = StreamingPredictor(model)
+    for t in range(3):
+        frame_audio = audio[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME]
+        np.testing.assert_allclose(predictor.step(frame_audio, faces[:, t]).p_now,
+                                   direct.step(frame_audio, faces[:, t]).p_now, atol=1e-6)
+    predictor.step_frames(audio[:, :SAMPLES_PER_FRAME], camera_frames(2))
+
+
+def test_streams_over_one_model_in_threads_keep_their_own_state():
+    base = StreamingPredictor(tiny_model("talknet"))
+    sessions = [session(20, seed=seed) for seed in (5, 6, 7)]
+    alone = [base.new_stream().steps(audio, faces, mask).p_now for audio, faces, mask in sessions]
+
+    def run(index: int) -> np.ndarray:
+        predictor, (audio, faces, mask) = base.new_stream(), sessions[index]
+        rows = [predictor.step(audio[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME], faces[:, t], mask[:, t])
+                for t in range(20)]
+        return np.stack([row.p_now for row in rows])
+
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        together = list(pool.map(run, range(3)))
+    for expected, got in zip(alone, together):
+        np.testing.assert_allclose(got, expected, atol=1e-5)
