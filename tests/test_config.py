@@ -6,7 +6,14 @@ import pytest
 import yaml
 
 from vapmodel.backbone_names import BACKBONES
-from vapmodel.config import BACKBONE_CONFIGS, Config, ConfigError, load_config, packaged_configs
+from vapmodel.config import (
+    BACKBONE_CONFIGS,
+    Config,
+    ConfigError,
+    load_config,
+    packaged_configs,
+    require_pretrained_weights,
+)
 
 
 def test_every_packaged_config_loads() -> None:
@@ -99,3 +106,14 @@ def test_paper_profiles_hold_the_papers_settings(name: str, lora: tuple) -> None
 def test_default_configs_stay_causal() -> None:
     for name in packaged_configs():
         assert load_config(name).model.causal is not name.startswith("paper_"), name
+
+
+def test_adapting_a_backbone_without_pretrained_weights_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match=r"no pretrained weights: set --set backbone.options.checkpoint=PATH"):
+        require_pretrained_weights(load_config("talknet"))
+    with pytest.raises(ConfigError, match="whisper_checkpoint"):
+        require_pretrained_weights(load_config("whisper_flamingo_small"))
+    require_pretrained_weights(load_config("talknet", ["model.finetune=full"]))  # from scratch, on purpose
+    require_pretrained_weights(load_config("tiny"))
+    weights = tmp_path / "pretrain_TalkSet.model"
+    require_pretrained_weights(load_config("talknet", [f"backbone.options.checkpoint={weights}"]))

@@ -7,7 +7,7 @@ import torch
 from helpers import FrameConvBackbone
 from torch import Tensor
 
-from vapmodel.backbones.base import SAMPLES_PER_FRAME
+from vapdata.constants import SAMPLES_PER_FRAME
 from vapmodel.config import LossConfig, ModelConfig, load_config
 from vapmodel.model import MMVAP, attention_bias, build_model, compute_losses, configure_finetuning
 from vapmodel.objective import va_to_labels, vap_loss

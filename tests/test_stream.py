@@ -12,6 +12,7 @@ from helpers import FrameConvBackbone
 
 from vapdata.constants import BUILD_CONFIG_NAME, NO_FACE_GREY, SAMPLES_PER_FRAME
 from vapdata.faces import FaceDetector, LiveFaceTracker, register_detector
+from vapmodel.backbones.speed import PrepackedConv2d, prepacking_works
 from vapmodel.config import ModelConfig, load_config
 from vapmodel.model import MMVAP, build_model
 from vapmodel.objective import p_now_p_future
@@ -150,7 +151,7 @@ def test_lora_model_streams_merged_and_leaves_the_model_unchanged() -> None:
     assert any("lora_" in name for name, _ in model.named_parameters())
 
 
-def test_prepared_model_folds_batchnorms_with_the_same_outputs_and_leaves_the_model_unchanged() -> None:
+def test_prepared_model_folds_batchnorms_and_prepacks_convolutions_with_the_same_outputs() -> None:
     model = tiny_model("talknet")
     gen = torch.Generator().manual_seed(3)
     norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
@@ -164,6 +165,8 @@ def test_prepared_model_folds_batchnorms_with_the_same_outputs_and_leaves_the_mo
     left = [m for m in prepared.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     assert 0 < len(left) < len(norms)  # those after a sum or an activation stay
     assert sum(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()) == len(norms)
+    prepacked = any(isinstance(m, PrepackedConv2d) for m in prepared.modules())
+    assert prepacked == prepacking_works() == torch.backends.mkldnn.is_available()  # the guard passes on this torch
     got = whole_session(prepared, audio, faces, mask)
     for key in expected:
         np.testing.assert_allclose(got[key], expected[key], atol=1e-5, rtol=0)

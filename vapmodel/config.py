@@ -243,6 +243,22 @@ def validate(config: Config) -> None:
             raise ConfigError(message)
 
 
+def require_pretrained_weights(config: Config) -> None:
+    """A :class:`ConfigError` when a full-size backbone is to be adapted (``frozen`` or
+    ``lora``) but none of its checkpoint options is set: its "pretrained" layers would be
+    random weights that never train, a run that looks normal and learns from noise."""
+    options = config.backbone.options
+    if config.model.finetune == "full" or options.get("size") == "tiny":
+        return
+    keys = [key for key in options if key.endswith("checkpoint")]
+    if keys and not any(options[key] for key in keys):
+        raise ConfigError(
+            f"backbone {config.backbone.name} is adapted with finetune '{config.model.finetune}' but has no "
+            f"pretrained weights: set --set backbone.options.{keys[0]}=PATH (docs/backbones.md says where to "
+            "get them), or --set model.finetune=full to train it from scratch"
+        )
+
+
 def _build(cls: type, data: Any, where: str) -> Any:
     """Instantiate dataclass ``cls`` from a mapping, recursing into nested dataclasses."""
     if data is None:

@@ -32,10 +32,9 @@ import webdataset as wds
 from torch import Tensor
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from vapdata.constants import BUILD_CONFIG_NAME
+from vapdata.constants import BUILD_CONFIG_NAME, SAMPLES_PER_FRAME
 from vapdata.index import IndexEntry
 from vapdata.shards import ChunkLayout, ChunkSpan, decode_sample, iter_indexed_samples
-from vapmodel.backbones.base import SAMPLES_PER_FRAME
 from vapmodel.config import DataConfig
 
 FeatureFn = Callable[[Tensor, Tensor], dict[str, Tensor]]

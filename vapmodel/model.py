@@ -119,8 +119,9 @@ class InterSpeakerLayer(nn.Module):
         flat = x.reshape(b * s, t, d)
         h = self.self_norm(flat)
         flat = flat + self.drop(self.self_attn(h, h, scope))
-        other = flat.view(b, s, t, d).flip(1).reshape(b * s, t, d)  # A <-> B
-        flat = flat + self.drop(self.cross_attn(self.cross_norm(flat), self.cross_norm(other), scope))
+        h = self.cross_norm(flat)
+        other = h.view(b, s, t, d).flip(1).reshape(b * s, t, d)  # A <-> B, normalised once
+        flat = flat + self.drop(self.cross_attn(h, other, scope))
         flat = flat + self.drop(self.ffn(self.ffn_norm(flat)))
         return flat.view(b, s, t, d)
 

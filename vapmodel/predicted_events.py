@@ -136,10 +136,12 @@ def onset_moments(table: PredictionTable, solo: np.ndarray, holder: np.ndarray, 
 def run_thresholds(run_dir: Path) -> tuple[dict[str, float], str]:
     """A run's tuned event thresholds and where they come from (else 0.5 for all, saying so).
 
-    `vapmodel evaluate` records them in ``RUN/eval_<split>.json`` (``meta.thresholds``,
-    tuned on the validation split); eval_test.json is preferred.
+    `vapmodel evaluate` records them in its JSON report (``meta.thresholds``, tuned on the
+    validation split), by default ``RUN/eval_<split>.json``, or wherever ``--out`` put it
+    inside the run directory: every JSON report there is read, eval_test.json first, then
+    the newest.
     """
-    reports = sorted(Path(run_dir).glob("eval_*.json"), key=lambda p: (p.name != "eval_test.json", p.name))
+    reports = sorted(Path(run_dir).glob("*.json"), key=lambda p: (p.name != "eval_test.json", -p.stat().st_mtime))
     for path in reports:
         try:
             meta = json.loads(path.read_text()).get("meta", {})
@@ -150,7 +152,7 @@ def run_thresholds(run_dir: Path) -> tuple[dict[str, float], str]:
             split = tuned_on.get("split", "val") if isinstance(tuned_on, dict) else tuned_on
             return {name: float(thresholds[name]) for name in EVENT_TYPES}, f"{path} (tuned on {split})"
     fixed = {name: FIXED_THRESHOLD for name in EVENT_TYPES}
-    return fixed, f"fixed {FIXED_THRESHOLD}: no tuned thresholds in {run_dir}/eval_*.json (run `vapmodel evaluate` first)"
+    return fixed, f"fixed {FIXED_THRESHOLD}: no evaluation report with tuned thresholds in {run_dir} (run `vapmodel evaluate` first)"
 
 
 def moments_report(table: PredictionTable, thresholds: dict[str, float], source: str) -> dict[str, Any]:

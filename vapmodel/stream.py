@@ -30,7 +30,7 @@ from torch import Tensor
 
 from vapdata.constants import BUILD_CONFIG_NAME, CROP_SIZE, NO_FACE_GREY, SAMPLES_PER_FRAME
 from vapdata.faces import LiveFaceTracker
-from vapmodel.backbones.speed import fold_batchnorms
+from vapmodel.backbones.speed import fold_batchnorms, prepack_convolutions
 from vapmodel.backbones.streaming import StreamState
 from vapmodel.lora import merge_lora
 from vapmodel.model import MMVAP
@@ -84,6 +84,7 @@ def prepare_model(model: MMVAP) -> MMVAP:
         )
     model = merge_lora(copy.deepcopy(model).eval())
     fold_batchnorms(model.backbone, model.backbone.conv_batchnorm_pairs())
+    prepack_convolutions(model.backbone)
     setattr(model, _PREPARED, True)
     return model
 

@@ -24,7 +24,7 @@ from vapdata.events import EVENT_TYPES
 from vapdata.index import IndexEntry
 from vapmodel.backbones.base import Backbone
 from vapmodel.cache import run_cache, stream_inputs
-from vapmodel.config import Config
+from vapmodel.config import Config, require_pretrained_weights
 from vapmodel.data import (
     WindowSpec,
     WindowStream,
@@ -273,6 +273,8 @@ def train(
 ) -> Path:
     """Train MM-VAP on the shards; ``resume`` continues the run in ``run_dir`` from its last checkpoint."""
     run_dir = Path(run_dir)
+    if backbone is None:
+        require_pretrained_weights(config)
     L.seed_everything(config.train.seed, workers=True, verbose=False)
     data = RunData.from_config(shards_dir, config)
     model = build_model(config, backbone)

@@ -12,10 +12,7 @@ from collections.abc import Iterator
 
 from torch import Tensor, nn
 
-from vapdata.constants import FRAME_HZ as VIDEO_FPS
-from vapdata.constants import SAMPLE_RATE, SAMPLES_PER_FRAME
-
-__all__ = ["SAMPLES_PER_FRAME", "SAMPLE_RATE", "VIDEO_FPS", "Backbone", "keep_batchnorm_frozen"]
+from vapdata.constants import FRAME_HZ
 
 
 class Backbone(nn.Module):
@@ -27,7 +24,7 @@ class Backbone(nn.Module):
     """
 
     dim: int = 256
-    frame_hz: int = VIDEO_FPS
+    frame_hz: int = FRAME_HZ
     causal: bool = True
     # Regular expressions matched (re.match, from the start) against module names: the
     # layers LoRA adapts (see vapmodel.lora), and the default rank/alpha for this backbone.

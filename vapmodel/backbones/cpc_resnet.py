@@ -29,7 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vapmodel.backbones.base import SAMPLES_PER_FRAME, Backbone
+from vapdata.constants import SAMPLES_PER_FRAME
+from vapmodel.backbones.base import Backbone
 from vapmodel.backbones.causal import CausalConv1d, CausalConv3d, set_causal
 from vapmodel.backbones.checkpoints import load_checkpoint, load_state_dict_strict, state_dict_of
 from vapmodel.backbones.streaming import multihead_attention, with_history

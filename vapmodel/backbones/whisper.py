@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vapmodel.backbones.base import SAMPLE_RATE, SAMPLES_PER_FRAME
+from vapdata.constants import SAMPLE_RATE, SAMPLES_PER_FRAME
 from vapmodel.backbones.causal import CausalConv1d
 from vapmodel.backbones.checkpoints import (
     CheckpointError,

@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from vapdata.constants import SAMPLES_PER_FRAME
 from vapdata.faces.crop import DEFAULT_CROP, mouth_roi
 from vapmodel.backbones.avhubert import (
     AVHUBERT_SIZES,
@@ -42,7 +43,7 @@ from vapmodel.backbones.avhubert import (
     avhubert_weights,
     mouth_rois,
 )
-from vapmodel.backbones.base import SAMPLES_PER_FRAME, Backbone
+from vapmodel.backbones.base import Backbone
 from vapmodel.backbones.checkpoints import load_checkpoint, load_state_dict_strict
 from vapmodel.backbones.whisper import (
     TOKENS_PER_VIDEO_FRAME,

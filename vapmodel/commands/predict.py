@@ -22,7 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="per-frame table: .parquet or .csv")
     parser.add_argument("--events", type=Path, default=None, metavar="FILE.json", help="predicted turn-taking moments")
     parser.add_argument("--png", type=Path, default=None, help="timeline picture of the outputs and moments")
-    parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (unset: torch's choice)")
+    parser.add_argument("--threads", type=positive_int, default=1,
+                        help="torch CPU threads (default 1: a frame is many small operations, and more threads mostly wait on each other)")
     parser.add_argument("--no-progress", action="store_true")
 
 
