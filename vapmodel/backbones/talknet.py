@@ -32,7 +32,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .base import SAMPLE_RATE, SAMPLES_PER_FRAME, Backbone
+from vapdata.constants import SAMPLE_RATE, SAMPLES_PER_FRAME
+
+from .base import Backbone
 from .causal import CausalConv1d, CausalConv2d, CausalConv3d, GlobalLayerNorm, set_causal
 from .checkpoints import CheckpointError, load_checkpoint, load_state_dict_strict
 from .speed import ChannelsLastMaxPool3d
