@@ -44,6 +44,7 @@ from vapdata.splits import SplitSession, make_splits, write_splits
 from vapdata.synth import synthesize_corpus
 from vapdata.va import segments_to_va
 from vapmodel.backbones.base import Backbone
+from vapmodel.backbones.streaming import StreamState
 from vapmodel.config import load_config
 from vapmodel.model import build_model
 from vapmodel.runs import save_weights, write_run_files
@@ -359,3 +360,14 @@ def expected_sources(times_ms: list[int], n_out: int, fps: int = 25) -> list[int
     ]
     first = next(k for k in shown if k is not None)
     return [first if k is None else k for k in shown]
+
+
+def stream_frame_by_frame(backbone: nn.Module, audio: Tensor, faces: Tensor) -> Tensor:
+    """``backbone`` fed one video frame (640 samples and one face) per call in one stream:
+    the per-frame outputs concatenated along time, to compare with one whole pass."""
+    state, outputs = StreamState(), []
+    with torch.no_grad(), state.active():
+        for t in range(faces.shape[1]):
+            outputs.append(backbone(audio[:, SAMPLES_PER_FRAME * t : SAMPLES_PER_FRAME * (t + 1)], faces[:, t : t + 1]))
+    return torch.cat(outputs, 1)
+

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import stream_frame_by_frame
 
 from vapmodel.backbones.checkpoints import CheckpointError
 from vapmodel.backbones.cpc_resnet import R3D18, CPCContext, CPCResNet, CPCResNetConfig
@@ -232,10 +233,6 @@ def test_backbone_streams_frame_by_frame():
     gen = torch.Generator().manual_seed(3)
     audio = torch.randn(2, 640 * 40, generator=gen) * 0.3
     faces = torch.randint(0, 256, (2, 40, 112, 112), generator=gen).float()
-    state, steps = StreamState(), []
     with torch.no_grad():
         whole = model(audio, faces)
-        with state.active():
-            for t in range(40):
-                steps.append(model(audio[:, 640 * t : 640 * (t + 1)], faces[:, t : t + 1]))
-    torch.testing.assert_close(torch.cat(steps, 1), whole, atol=1e-5, rtol=0)
+    torch.testing.assert_close(stream_frame_by_frame(model, audio, faces), whole, atol=1e-5, rtol=0)

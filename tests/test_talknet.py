@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import stream_frame_by_frame
 
 from vapmodel.backbones.checkpoints import CheckpointError
-from vapmodel.backbones.streaming import StreamState, set_context_frames
+from vapmodel.backbones.streaming import set_context_frames
 from vapmodel.backbones.talknet import TalkNet, TalkNetConfig, mfcc
 
 OFFICIAL_PARAMETERS = 15_743_451
@@ -388,10 +389,6 @@ def test_streamed_frames_equal_the_whole_sequence():
     gen = torch.Generator().manual_seed(2)
     audio = torch.rand(2, 640 * 30, generator=gen) * 2 - 1
     faces = torch.rand(2, 30, 112, 112, generator=gen) * 255
-    state, outputs = StreamState(), []
     with torch.no_grad():
         whole = network(audio, faces)
-        with state.active():
-            for t in range(30):
-                outputs.append(network(audio[:, 640 * t : 640 * (t + 1)], faces[:, t : t + 1]))
-    torch.testing.assert_close(torch.cat(outputs, 1), whole, atol=1e-5, rtol=0)
+    torch.testing.assert_close(stream_frame_by_frame(network, audio, faces), whole, atol=1e-5, rtol=0)
