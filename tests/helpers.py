@@ -27,13 +27,13 @@ from vapdata.constants import (
     NO_FACE_GREY,
     SAMPLE_RATE,
     SAMPLES_PER_FRAME,
+    SHARD_FORMAT_VERSION,
     SPEAKER_KEYS,
 )
 from vapdata.index import IndexEntry, write_index
 from vapdata.media.audio import load_audio
 from vapdata.session import Session, Speaker
 from vapdata.shards import (
-    FORMAT_VERSION,
     Chunk,
     ChunkLayout,
     SessionShardWriter,
@@ -202,7 +202,7 @@ def boxes_for_mask(mask: np.ndarray) -> np.ndarray:
 def chunk_of(arrays: dict[str, np.ndarray], span, session: str = "synth/s0", language: str = "en") -> Chunk:
     lo, hi = span.start_frame, span.end_frame
     meta = {
-        "format_version": FORMAT_VERSION, "session": session, "corpus": session.split("/")[0],
+        "format_version": SHARD_FORMAT_VERSION, "session": session, "corpus": session.split("/")[0],
         "language": language, "chunk_index": span.index, "start_frame": lo, "start_s": span.start_s,
         "end_s": span.end_s, "n_frames": hi - lo, "frame_hz": 25, "sample_rate": 16000,
     }

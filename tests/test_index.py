@@ -6,8 +6,8 @@ import json
 
 import pytest
 
+from vapdata.constants import SHARD_FORMAT_VERSION
 from vapdata.index import (
-    FORMAT_VERSION,
     IndexEntry,
     SessionIndexError,
     ShardInfo,
@@ -46,7 +46,7 @@ def test_round_trip_sorted_and_byte_deterministic(tmp_path):
     assert isinstance(back[0].shards[0], ShardInfo)
     write_index(tmp_path, list(reversed(entries)))
     assert index_path(tmp_path).read_bytes() == first
-    assert json.loads(first.splitlines()[0])["format_version"] == FORMAT_VERSION
+    assert json.loads(first.splitlines()[0])["format_version"] == SHARD_FORMAT_VERSION
 
 
 def test_unknown_fields_are_kept_and_unknown_version_refused(tmp_path):

@@ -11,10 +11,9 @@ import pytest
 import webdataset as wds
 from helpers import boxes_for_mask
 
-from vapdata.constants import CROP_SIZE
+from vapdata.constants import CROP_SIZE, SHARD_FORMAT_VERSION
 from vapdata.index import IndexEntry, ShardInfo, write_index
 from vapdata.shards import (
-    FORMAT_VERSION,
     Chunk,
     ChunkLayout,
     SessionShardWriter,
@@ -110,7 +109,7 @@ def make_chunk(n: int = 50, key: str = "noxi-001__c00000") -> Chunk:
         mask=mask,
         va=(rng.random((n, 2)) > 0.5).astype(np.uint8),
         va_segments={"a": [[0.1, 1.0]], "b": []},
-        meta={"format_version": FORMAT_VERSION, "n_frames": n, "start_frame": 0,
+        meta={"format_version": SHARD_FORMAT_VERSION, "n_frames": n, "start_frame": 0,
               "sample_rate": 16000, "frame_hz": 25, "session": "noxi/001"},
         boxes=boxes_for_mask(mask),
     )
@@ -142,7 +141,7 @@ def test_inconsistent_or_unknown_samples_are_refused():
     with pytest.raises(ShardFormatError):
         encode_sample(chunk)
     sample = encode_sample(make_chunk())
-    version = f'"format_version":{FORMAT_VERSION}'.encode()
+    version = f'"format_version":{SHARD_FORMAT_VERSION}'.encode()
     sample["meta.json"] = sample["meta.json"].replace(version, b'"format_version":9')
     with pytest.raises(ShardFormatError, match="format_version"):
         decode_sample(sample)
@@ -172,7 +171,7 @@ def test_format_1_samples_are_still_read():
     chunk = make_chunk()
     sample = encode_sample(chunk)
     del sample["boxes.npy"]  # what a format-1 build wrote
-    version = f'"format_version":{FORMAT_VERSION}'.encode()
+    version = f'"format_version":{SHARD_FORMAT_VERSION}'.encode()
     sample["meta.json"] = sample["meta.json"].replace(version, b'"format_version":1')
     old = decode_sample(sample)
     assert old.boxes is None and old.meta["format_version"] == 1

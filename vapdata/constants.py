@@ -14,6 +14,9 @@ SAMPLES_PER_FRAME = SAMPLE_RATE // FRAME_HZ  # 640
 CROP_SIZE = 112  # face crop side in pixels
 NO_FACE_GREY = 128  # pixel value of a crop without a face (and of borders outside the frame)
 
+SHARD_FORMAT_VERSION = 2  # the shard format written (2: + boxes.npy, crop preset, face look-ahead)
+READABLE_SHARD_FORMATS = (1, 2)  # the shard formats read (samples and index entries alike)
+
 INDEX_NAME = "index.jsonl"
 SPLITS_NAME = "splits.json"
 BUILD_CONFIG_NAME = "build_config.json"

@@ -16,11 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vapdata.constants import FRAME_HZ, INDEX_NAME
+from vapdata.constants import FRAME_HZ, INDEX_NAME, READABLE_SHARD_FORMATS, SHARD_FORMAT_VERSION
 from vapdata.fsutil import atomic_write_bytes
 
-FORMAT_VERSION = 2  # the shard format's number (2: crop boxes, crop preset, face look-ahead)
-READABLE_FORMATS = (1, 2)
 FORMAT1_FACE_LOOKAHEAD = 18  # format-1 shards: the former offline face pipeline's look-ahead
 PARTIAL_PREFIX = "index.part-"
 
@@ -56,7 +54,7 @@ class IndexEntry:
     input_fingerprint: str = ""
     config_fingerprint: str = ""
     tool_version: str = ""
-    format_version: int = FORMAT_VERSION
+    format_version: int = SHARD_FORMAT_VERSION
     extra: dict = field(default_factory=dict)  # fields written by newer tools, kept as is
 
     def __post_init__(self) -> None:
@@ -75,11 +73,11 @@ class IndexEntry:
     @classmethod
     def from_json(cls, record: dict) -> IndexEntry:
         """Entry from a JSON object; refuses a format version this tool does not know."""
-        version = record.get("format_version", FORMAT_VERSION)
-        if version not in READABLE_FORMATS:
+        version = record.get("format_version", SHARD_FORMAT_VERSION)
+        if version not in READABLE_SHARD_FORMATS:
             raise SessionIndexError(
                 f"session {record.get('id')!r} has index format_version {version}; this tool "
-                f"reads versions {', '.join(map(str, READABLE_FORMATS))}: rebuild the shards or "
+                f"reads versions {', '.join(map(str, READABLE_SHARD_FORMATS))}: rebuild the shards or "
                 "upgrade the tool"
             )
         known = {f.name for f in fields(cls)} - {"extra"}

@@ -11,10 +11,10 @@ from pathlib import Path
 from typing import Any
 
 from vapdata import __version__
-from vapdata.constants import FRAME_HZ
+from vapdata.constants import FRAME_HZ, SHARD_FORMAT_VERSION
 from vapdata.faces.crop import DEFAULT_CROP, crop_preset
 from vapdata.session import Session
-from vapdata.shards import DEFAULT_SHARD_BYTES, FORMAT_VERSION, ChunkLayout, FaceCodec
+from vapdata.shards import DEFAULT_SHARD_BYTES, ChunkLayout, FaceCodec
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ class BuildConfig:
         return FaceCodec(crf=self.face_crf, preset=self.face_preset)
 
     def to_json(self) -> dict:
-        return {**asdict(self), "format_version": FORMAT_VERSION, "tool_version": __version__}
+        return {**asdict(self), "format_version": SHARD_FORMAT_VERSION, "tool_version": __version__}
 
     def fingerprint(self) -> str:
         """Hash of the configuration, format and tool version."""

@@ -30,12 +30,17 @@ from vapdata.align import (
 from vapdata.build.buffers import ChunkStorage, FaceBuffer, RollingBuffer
 from vapdata.build.config import BuildConfig, input_fingerprint
 from vapdata.build.media import MediaSources, SessionMedia
-from vapdata.constants import FRAME_HZ, SAMPLE_RATE, SAMPLES_PER_FRAME, SPEAKER_KEYS
+from vapdata.constants import (
+    FRAME_HZ,
+    SAMPLE_RATE,
+    SAMPLES_PER_FRAME,
+    SHARD_FORMAT_VERSION,
+    SPEAKER_KEYS,
+)
 from vapdata.faces.crop import crop_description
 from vapdata.index import IndexEntry, ShardInfo
 from vapdata.session import Session
 from vapdata.shards import (
-    FORMAT_VERSION,
     Chunk,
     ChunkSpan,
     SessionShardWriter,
@@ -196,7 +201,7 @@ class SessionBuild:
         session = self.session
         detector = self.media.detector_info()
         return {
-            "format_version": FORMAT_VERSION,
+            "format_version": SHARD_FORMAT_VERSION,
             "session": session.id,
             "corpus": session.corpus,
             "language": session.language,

@@ -8,7 +8,6 @@ window geometry, :mod:`~vapdata.shards.codecs` the sample encoders and decoders,
 from __future__ import annotations
 
 from vapdata.shards.codecs import (
-    FORMAT_VERSION,
     Chunk,
     FaceCodec,
     ShardFormatError,
@@ -33,7 +32,6 @@ from vapdata.shards.tario import (
 
 __all__ = [
     "DEFAULT_SHARD_BYTES",
-    "FORMAT_VERSION",
     "PARTIAL_SUFFIX",
     "Chunk",
     "ChunkLayout",

@@ -17,11 +17,16 @@ from typing import Any
 
 import numpy as np
 
-from vapdata.constants import CROP_SIZE, FRAME_HZ, SAMPLE_RATE, SPEAKER_KEYS
+from vapdata.constants import (
+    CROP_SIZE,
+    FRAME_HZ,
+    READABLE_SHARD_FORMATS,
+    SAMPLE_RATE,
+    SHARD_FORMAT_VERSION,
+    SPEAKER_KEYS,
+)
 from vapdata.shards.layout import samples_per_frame
 
-FORMAT_VERSION = 2  # 2: + boxes.npy (the crop box of every frame and speaker)
-READABLE_FORMATS = (1, 2)
 MEMBERS_V1 = (
     "audio.flac",
     "faces_a.mp4",
@@ -245,7 +250,7 @@ def _json_bytes(value: object) -> bytes:
 def encode_sample(chunk: Chunk, codec: FaceCodec = FaceCodec()) -> dict[str, bytes | str]:
     """Chunk -> WebDataset sample (``__key__`` + member suffix -> bytes), format 2."""
     if chunk.boxes is None:
-        raise ShardFormatError(f"{chunk.key}: a format-{FORMAT_VERSION} sample needs boxes")
+        raise ShardFormatError(f"{chunk.key}: a format-{SHARD_FORMAT_VERSION} sample needs boxes")
     chunk.validate()
     sample: dict[str, bytes | str] = {
         "__key__": chunk.key,
@@ -273,10 +278,10 @@ def decode_sample(sample: dict, audio_dtype: str = "float32") -> Chunk:
     where = f"{sample['__url__']}: {key}" if "__url__" in sample else f"sample {key}"
     meta = _decoded(sample, "meta.json", json.loads, where)
     version = meta.get("format_version")
-    if version not in READABLE_FORMATS:
+    if version not in READABLE_SHARD_FORMATS:
         raise ShardFormatError(
             f"sample {key}: format_version {version}, this tool reads "
-            f"{', '.join(map(str, READABLE_FORMATS))}: rebuild the shards or upgrade vapdata"
+            f"{', '.join(map(str, READABLE_SHARD_FORMATS))}: rebuild the shards or upgrade vapdata"
         )
     missing = [m for m in (MEMBERS if version >= 2 else MEMBERS_V1) if m not in sample]
     if missing:
