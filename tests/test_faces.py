@@ -394,6 +394,7 @@ def test_live_tracker_gives_the_builds_crops(grid_dir):
     assert crop.shape == (112, 112) and present and np.isfinite(box).all()
     with pytest.raises(ValueError, match="look ahead"):
         LiveFaceTracker(lookahead=3)
+    assert LiveFaceTracker(lookahead=0).config == LiveFaceTracker().config  # saying it is causal is fine
 
 
 def test_live_tracker_from_a_build_config():

@@ -95,10 +95,16 @@ def crop_preset(name: str | CropPreset) -> CropPreset:
     return CROP_PRESETS[name]
 
 
+def s3fd_calibration(preset: CropPreset, detector: str) -> BoxCalibration | None:
+    """The correction a calibrated preset applies to ``detector``'s boxes (none for
+    uncalibrated presets; a detector without one is taken as S3FD-like as it is)."""
+    return S3FD_CALIBRATION.get(detector, BoxCalibration()) if preset.calibrated else None
+
+
 def crop_description(preset: str | CropPreset, detector: str) -> dict:
     """A preset's geometry and the calibration it applies to ``detector``'s boxes (for meta)."""
     preset = crop_preset(preset)
-    calibration = S3FD_CALIBRATION.get(detector, BoxCalibration()) if preset.calibrated else None
+    calibration = s3fd_calibration(preset, detector)
     return {
         "preset": preset.name,
         "side": preset.side,
@@ -119,8 +125,8 @@ def preset_crop_box(
     x0, y0, x1, y1 = (float(v) for v in box[:4])
     size = max(x1 - x0, y1 - y0)
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    if preset.calibrated:
-        calibration = S3FD_CALIBRATION.get(detector, BoxCalibration())
+    calibration = s3fd_calibration(preset, detector)
+    if calibration is not None:
         cx, cy = cx + calibration.dx * size, cy + calibration.dy * size
         size *= calibration.scale
     half = preset.side * size / 2

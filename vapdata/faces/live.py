@@ -35,7 +35,7 @@ class LiveFaceTracker:
         detector_options: dict[str, Any] | None = None,
         **options: Any,
     ) -> None:
-        if options.get("lookahead"):
+        if options.pop("lookahead", 0):
             raise ValueError("a live tracker cannot look ahead: use lookahead=0")
         self._core = FaceTracker(
             detector, detector_options, CROP_SIZE, crop=preset, lookahead=0, **options

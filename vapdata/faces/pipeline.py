@@ -222,7 +222,7 @@ class FaceTracker:
                     return
                 entry.box, entry.detected = box, True
 
-    def _hold(self, entry: _Entry) -> np.ndarray | None:
+    def _hold(self) -> np.ndarray | None:
         """The box a frame without detection keeps: the last hit's, unless the gap is long.
 
         The gap runs from the last emitted hit to the next buffered hit or, without one,
@@ -239,7 +239,7 @@ class FaceTracker:
         """Hold, smooth, crop and count the oldest buffered frame, then forget its pixels."""
         entry = self._buffer.popleft()
         if entry.box is None:
-            entry.box = self._hold(entry)
+            entry.box = self._hold()
         if entry.detected:
             self._last_hit = (entry.index, entry.box)
         self._count(entry)
@@ -293,7 +293,6 @@ class FaceCropStream:
     def __init__(self, frames: Iterable[np.ndarray], **options: Any) -> None:
         self.frames = frames
         self.tracker = FaceTracker(**options)
-        self.detector = self.tracker.detector
         self.config = self.tracker.config
         self.timeline: TimelineStream | None = None  # set by crop_video_faces
         self._started = False
