@@ -207,8 +207,9 @@ class Pauses(NamedTuple):
         return Pauses(*(field[keep] for field in self))
 
 
-def find_pauses(va: np.ndarray, frames: EventFrames, max_frame: int) -> Pauses:
-    """onlyX → silence → onlyY silences kept by the duration, context and solo conditions."""
+def find_pauses(va: np.ndarray, filled: np.ndarray, frames: EventFrames, max_frame: int) -> Pauses:
+    """onlyX → silence → onlyY silences kept by the duration, context and solo conditions
+    (the solo conditions read ``filled``, the VA of :func:`fill_pauses`)."""
     islands = find_islands(session_dialog_states(va))
     i = pause_triads(islands)
     speaker = solo_speaker(islands.value)
@@ -220,7 +221,7 @@ def find_pauses(va: np.ndarray, frames: EventFrames, max_frame: int) -> Pauses:
         pre_solo=islands.length[i - 1],
         post_solo=islands.length[i + 1],
     )
-    counter = ActivityCounter(fill_pauses(va))
+    counter = ActivityCounter(filled)
     start, onset = pauses.silence_start, pauses.onset
     keep = (
         (onset - start >= frames.min_silence)
@@ -251,9 +252,9 @@ def prediction_regions(pauses: Pauses, frames: EventFrames) -> list[Region]:
     return _regions(start[keep], pauses.silence_start[keep], pauses.following[keep])
 
 
-def shift_hold_events(va: np.ndarray, frames: EventFrames, max_frame: int) -> Events:
+def shift_hold_events(va: np.ndarray, filled: np.ndarray, frames: EventFrames, max_frame: int) -> Events:
     """shift, hold, long, pred_shift and pred_hold regions of one session."""
-    pauses = find_pauses(va, frames, max_frame)
+    pauses = find_pauses(va, filled, frames, max_frame)
     is_shift = pauses.previous != pauses.following
     shifts, holds = pauses.select(is_shift), pauses.select(~is_shift)
     return {
@@ -310,9 +311,9 @@ def backchannel_negative_regions(
     return _regions(start[keep], end[keep], 1 - speaker[keep])
 
 
-def backchannel_events(va: np.ndarray, frames: EventFrames, max_frame: int) -> Events:
-    """backchannel, pred_backchannel and bc_negative_regions of one session."""
-    filled = fill_pauses(va)
+def backchannel_events(filled: np.ndarray, frames: EventFrames, max_frame: int) -> Events:
+    """backchannel, pred_backchannel and bc_negative_regions of one session (from the VA of
+    :func:`fill_pauses`)."""
     backchannels = find_backchannels(filled, frames, max_frame)
     return {
         "backchannel": backchannels,
@@ -349,9 +350,10 @@ def extract_events(
     frames = config.frames(frame_hz)
     if max_frame is None:
         max_frame = default_max_frame(len(va), frame_hz)
+    filled = fill_pauses(va)  # computed once: both event families read it
     events = {
-        **shift_hold_events(va, frames, max_frame),
-        **backchannel_events(va, frames, max_frame),
+        **shift_hold_events(va, filled, frames, max_frame),
+        **backchannel_events(filled, frames, max_frame),
     }
     return {key: sort_regions(events[key], key in LISTENER_KEYS) for key in EVENT_KEYS}
 
