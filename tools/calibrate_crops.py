@@ -118,13 +118,6 @@ def geometry(points: np.ndarray, crop_box) -> np.ndarray:
 COLUMNS = ("iod", "eye_row", "mouth_row", "chin_row", "mouth_col", "mouth_width")
 
 
-def preset_geometry(clip: Path, landmarks, detector: str, options: dict, preset: str) -> list:
-    """Geometry rows of the pipeline's crops of one clip (frames with a face and landmarks)."""
-    stream = crop_video_faces(clip, detector=detector, detector_options=options or None, crop=preset)
-    return [geometry(landmarks[f.index], f.crop_box) for f in stream
-            if f.present and f.index in landmarks]
-
-
 def parse_options(values: list[str]) -> dict[str, dict]:
     """``detector:key=value`` flags -> {detector: {key: value}}."""
     out: dict[str, dict] = {}
@@ -161,10 +154,13 @@ def main(argv: list[str] | None = None) -> int:
     landmarks = {clip.name: clip_landmarks(clip, mesh) for clip in clips}
     report: dict = {"clips": [c.name for c in clips], "calibration": {}, "geometry": {}}
     print(f"{len(clips)} clips, {sum(map(len, landmarks.values()))} frames with landmarks")
+    # the tracked box does not depend on the crop preset: track once, cut every preset from it
+    tracked = {(c.name, name): {i: box for i, box in tracked_boxes(c, name, options.get(name, {})).items()
+                                if i in landmarks[c.name]}
+               for c in clips for name in detectors}
     for name in detectors:
         pairs = [(oval_box(landmarks[c.name][i], oval), box) for c in clips
-                 for i, box in tracked_boxes(c, name, options.get(name, {})).items()
-                 if i in landmarks[c.name]]
+                 for i, box in tracked[c.name, name].items()]
         report["calibration"][name] = {**calibration(*zip(*pairs, strict=True)), "n": len(pairs)}
         print(f"calibration {name}: {report['calibration'][name]}")
     print(f"{'preset':8} {'detector':10} {'n':>4} " + " ".join(f"{c:>11}" for c in COLUMNS))
@@ -173,8 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = {("target", "s3fd-like"): target}
     for preset in CROP_PRESETS:
         for name in detectors:
-            rows[preset, name] = [row for c in clips for row in preset_geometry(
-                c, landmarks[c.name], name, options.get(name, {}), preset)]
+            rows[preset, name] = [geometry(landmarks[c.name][i], preset_crop_box(box, preset, name))
+                                  for c in clips for i, box in tracked[c.name, name].items()]
     for (preset, name), values in rows.items():
         median = np.median(np.array(values), axis=0)
         report["geometry"][f"{preset}/{name}"] = {
