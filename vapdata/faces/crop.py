@@ -195,6 +195,15 @@ def mouth_roi(preset: str | CropPreset = DEFAULT_CROP) -> tuple[float, float, fl
     return row, col, side
 
 
+def mouth_square(roi: tuple[float, float, float], height: int, width: int) -> tuple[int, int, int]:
+    """Top, left and side in pixels of the centre 88/96 of a mouth region ``roi`` (centre
+    row, centre column, side as fractions of the crop): AV-HuBERT is tested on the 88x88
+    centre of its 96x96 regions. Not clipped to the crop: callers decide what sticking out means."""
+    row, col, side = roi
+    pixels = round(side * min(height, width) * MOUTH_SIZE / 96)
+    return round(row * height - pixels / 2), round(col * width - pixels / 2), pixels
+
+
 def mouth_region(crops: np.ndarray, preset: str | CropPreset = DEFAULT_CROP) -> np.ndarray:
     """Whisper-Flamingo's mouth input from face crops: (..., S, S) uint8 -> (..., 88, 88) uint8.
 
@@ -203,9 +212,8 @@ def mouth_region(crops: np.ndarray, preset: str | CropPreset = DEFAULT_CROP) -> 
     """
     crops = np.asarray(crops, np.uint8)
     size = crops.shape[-1]
-    row, col, side = mouth_roi(preset)
-    pixels = max(1, round(side * size * MOUTH_SIZE / 96))
-    top, left = round(row * size - pixels / 2), round(col * size - pixels / 2)
+    top, left, pixels = mouth_square(mouth_roi(preset), size, size)
+    pixels = max(1, pixels)
     top, left = min(max(top, 0), size - pixels), min(max(left, 0), size - pixels)
     flat = crops[..., top : top + pixels, left : left + pixels].reshape(-1, pixels, pixels)
     interpolation = cv2.INTER_AREA if pixels > MOUTH_SIZE else cv2.INTER_LINEAR

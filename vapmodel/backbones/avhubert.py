@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vapdata.faces.crop import DEFAULT_CROP, mouth_roi
+from vapdata.faces.crop import DEFAULT_CROP, MOUTH_SIZE, mouth_roi, mouth_square
 from vapmodel.backbones.base import keep_batchnorm_frozen
 from vapmodel.backbones.causal import CausalConv3d
 from vapmodel.backbones.checkpoints import (
@@ -46,7 +46,6 @@ from vapmodel.backbones.checkpoints import (
 from vapmodel.backbones.speed import ChannelsLastMaxPool3d
 from vapmodel.backbones.streaming import cached_attention, with_history
 
-MOUTH_SIZE = 88
 # AV-HuBERT's input normalisation, after scaling pixels to [0, 1].
 MOUTH_MEAN = 0.421
 MOUTH_STD = 0.165
@@ -99,9 +98,7 @@ def mouth_rois(faces: Tensor, roi: tuple[float, float, float] = MOUTH_ROI) -> Te
     AV-HuBERT's mean 0.421 and std 0.165.
     """
     height, width = faces.shape[-2:]
-    centre_y, centre_x, side = roi
-    size = round(side * min(height, width) * MOUTH_SIZE / 96)
-    top, left = round(centre_y * height - size / 2), round(centre_x * width - size / 2)
+    top, left, size = mouth_square(roi, height, width)
     if size < 1 or top < 0 or left < 0 or top + size > height or left + size > width:
         raise ValueError(f"mouth region {roi} does not fit in {height}x{width} face crops")
     mouths = faces[..., top:top + size, left:left + size].float()
