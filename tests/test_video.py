@@ -49,6 +49,17 @@ def test_30fps_maps_by_timestamp(tmp_path):
     assert (stats.decoded, stats.emitted, stats.dropped, stats.repeated) == (90, 75, 15, 0)
 
 
+def test_12_5fps_shows_every_frame_twice(tmp_path):
+    times = [k * 80 for k in range(25)]  # 2 s at 12.5 fps
+    stream = iter_timeline_frames(write_level_video(tmp_path / "v12.mkv", times))
+    got = levels(stream)
+    assert len(got) == 49  # last frame at 1.92 s -> slot 48
+    assert got == expected_sources(times, 49)
+    assert got[:6] == [0, 0, 1, 1, 2, 2]
+    stats = stream.stats
+    assert (stats.decoded, stats.dropped, stats.repeated) == (25, 0, 24)
+
+
 def test_variable_rate_repeats_gaps_and_drops_surplus(tmp_path):
     # a late start, a burst (several frames in one slot) and a long gap
     times = [100, 120, 130, 150, 160, 400, 440, 480]
