@@ -9,20 +9,13 @@ index, every sample decoded, sample counts, chunk order and the chunk layout.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable
 from pathlib import Path
 
 from vapdata.constants import BUILD_CONFIG_NAME
 from vapdata.index import IndexEntry
-from vapdata.shards import (
-    PARTIAL_SUFFIX,
-    ChunkLayout,
-    ShardFormatError,
-    decode_sample,
-    file_sha256,
-    iter_shard_samples,
-)
+from vapdata.shards import PARTIAL_SUFFIX, ChunkLayout, ShardFormatError, decode_sample
+from vapdata.shards.tario import iter_checked_samples
 
 
 def verify_entry(shards_dir: Path, entry: IndexEntry) -> list[str]:
@@ -31,26 +24,14 @@ def verify_entry(shards_dir: Path, entry: IndexEntry) -> list[str]:
     layout = ChunkLayout(**entry.extra["chunk_layout"]) if "chunk_layout" in entry.extra else None
     chunk_indices = []
     for shard in entry.shards:
-        path = shards_dir / shard.name
-        if not path.is_file():
-            problems.append(f"{shard.name}: missing")
-            continue
-        if path.stat().st_size != shard.bytes or file_sha256(path) != shard.sha256:
-            problems.append(f"{shard.name}: size or sha256 differs from the index")
-            continue
-        count = 0
         try:
-            for sample in iter_shard_samples(path):
+            for sample in iter_checked_samples(shards_dir / shard.name, shard, sha256=True):
                 chunk = decode_sample(sample)
-                count += 1
                 chunk_indices.append(chunk.meta["chunk_index"])
                 if chunk.meta["session"] != entry.id:
                     problems.append(f"{sample['__key__']}: belongs to {chunk.meta['session']}")
         except (ShardFormatError, ValueError, OSError) as error:
             problems.append(f"{shard.name}: {error}")
-            continue
-        if count != shard.samples:
-            problems.append(f"{shard.name}: {count} samples, the index says {shard.samples}")
     if not problems and chunk_indices != list(range(entry.n_samples)):
         problems.append(f"chunk indices {chunk_indices[:5]}... are not 0..{entry.n_samples - 1}")
     if not problems and layout is not None and len(layout.chunks(entry.n_frames)) != entry.n_samples:
@@ -99,9 +80,10 @@ def never_built(shards_dir: Path, entries: Iterable[IndexEntry]) -> list[str]:
 
     Empty when the build config does not say which corpus it read or that folder is gone.
     """
+    from vapdata.build.corpus import read_report
     from vapdata.corpora import discover
 
-    config = _read_json(shards_dir / BUILD_CONFIG_NAME) or {}
+    config = read_report(shards_dir / BUILD_CONFIG_NAME) or {}
     corpus, root, manifest = config.get("corpus"), config.get("root"), config.get("manifest")
     if not corpus or not root or not Path(root).is_dir():
         return []
@@ -110,10 +92,3 @@ def never_built(shards_dir: Path, entries: Iterable[IndexEntry]) -> list[str]:
             "or its build failed: see the build report)"
             for session in discover(corpus, root, manifest)
             if session.id not in built and session.has_media and not session.problems]
-
-
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, ValueError):
-        return None
