@@ -31,10 +31,8 @@ def atomic_write_many(files: Iterable[tuple[str | os.PathLike, bytes]]) -> None:
     try:
         for path, data in files:
             target = Path(path)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            fd, tmp = _temp_file_beside(target)
             staged.append((tmp, target))
-            os.fchmod(fd, _default_file_mode())  # mkstemp's 0600 would make outputs private
             with os.fdopen(fd, "wb") as handle:
                 handle.write(data)
         for tmp, target in staged:
@@ -50,9 +48,7 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     """A temporary path beside ``path`` for writers that need a file name (encoders,
     ``torch.save``): renamed to ``path`` when the block succeeds, removed when it fails."""
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.fchmod(fd, _default_file_mode())
+    fd, tmp = _temp_file_beside(target)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -60,6 +56,20 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _temp_file_beside(target: Path) -> tuple[int, str]:
+    """A new temporary file (open descriptor, path) in ``target``'s folder, created if
+    needed, with the mode ``open()`` would give (mkstemp's 0600 would make outputs private)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        os.fchmod(fd, _default_file_mode())
+    except OSError:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    return fd, tmp
 
 
 def _default_file_mode() -> int:
