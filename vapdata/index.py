@@ -103,11 +103,21 @@ def index_path(shards_dir: str | os.PathLike) -> Path:
     return Path(shards_dir) / INDEX_NAME
 
 
-def partial_index_name(part: int, n_parts: int) -> str:
-    """File name of the index a ``--part part/n_parts`` build writes (1-based part)."""
+def check_part(part: int, n_parts: int) -> None:
+    """Raise ValueError unless ``--part part/n_parts`` is a valid (1-based) part."""
     if not 1 <= part <= n_parts:
         raise ValueError(f"part {part} is not in 1..{n_parts}")
-    return f"{PARTIAL_PREFIX}{part:03d}-of-{n_parts:03d}.jsonl"
+
+
+def part_tag(part: int, n_parts: int) -> str:
+    """``part-PPP-of-NNN``: how the files of a ``--part part/n_parts`` build are named."""
+    return f"part-{part:03d}-of-{n_parts:03d}"
+
+
+def partial_index_name(part: int, n_parts: int) -> str:
+    """File name of the index a ``--part part/n_parts`` build writes (1-based part)."""
+    check_part(part, n_parts)
+    return f"index.{part_tag(part, n_parts)}.jsonl"
 
 
 def read_index_file(path: str | os.PathLike) -> list[IndexEntry]:

@@ -19,6 +19,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from vapdata.index import part_tag
+
 log = logging.getLogger(__name__)
 
 WHOLE_LOCK = "build.lock"
@@ -61,8 +63,8 @@ class LockHolder:
 
 
 def lock_name(part: int = 1, n_parts: int = 1) -> str:
-    """``build.lock`` for a whole build, ``build.part-IIII-of-NNN.lock`` for a part."""
-    return WHOLE_LOCK if n_parts == 1 else f"build.part-{part:03d}-of-{n_parts:03d}.lock"
+    """``build.lock`` for a whole build, ``build.part-PPP-of-NNN.lock`` for a part."""
+    return WHOLE_LOCK if n_parts == 1 else f"build.{part_tag(part, n_parts)}.lock"
 
 
 def read_holder(path: Path) -> LockHolder | None:

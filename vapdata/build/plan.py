@@ -9,7 +9,7 @@ from pathlib import Path
 
 from vapdata.build.config import BuildConfig, input_fingerprint
 from vapdata.constants import BUILD_REPORT_NAME, INDEX_NAME
-from vapdata.index import IndexEntry, partial_index_name, read_index_file
+from vapdata.index import IndexEntry, check_part, part_tag, partial_index_name, read_index_file
 from vapdata.session import Session
 from vapdata.shards import PARTIAL_SUFFIX
 
@@ -25,8 +25,7 @@ class BuildPlan:
 
 def select_part(sessions: Sequence[Session], part: int, n_parts: int) -> list[Session]:
     """Sessions of ``--part part/n_parts`` (1-based): every n-th session by sorted id."""
-    if not 1 <= part <= n_parts:
-        raise ValueError(f"part {part} is not in 1..{n_parts}")
+    check_part(part, n_parts)
     ordered = sorted(sessions, key=lambda s: s.id)
     return ordered[part - 1 :: n_parts]
 
@@ -38,12 +37,12 @@ def index_file_name(part: int = 1, n_parts: int = 1) -> str:
 
 def report_file_name(part: int = 1, n_parts: int = 1) -> str:
     """``build_report.json`` for a whole build, a per-part report for ``--part``."""
-    return BUILD_REPORT_NAME if n_parts == 1 else f"build_report.part-{part:03d}-of-{n_parts:03d}.json"
+    return BUILD_REPORT_NAME if n_parts == 1 else f"build_report.{part_tag(part, n_parts)}.json"
 
 
 def finished_file_name(part: int = 1, n_parts: int = 1) -> str:
     """The marker a build writes once it ran to the end (``build.finished`` or per part)."""
-    return "build.finished" if n_parts == 1 else f"build.part-{part:03d}-of-{n_parts:03d}.finished"
+    return "build.finished" if n_parts == 1 else f"build.{part_tag(part, n_parts)}.finished"
 
 
 def existing_entries(out_dir: Path, index_name: str) -> dict[str, IndexEntry]:
