@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     print(format_summary(entries))
     if args.png:
         try:
-            chunk = chunk_at(args.shards, [s.name for s in entries[0].shards], args.start)
+            chunk = chunk_at(args.shards, entries[0].shards, args.start)
         except ShardFormatError as error:
             raise CommandError(str(error)) from None
         draw_contact_sheet(chunk, args.png, args.start, args.seconds, args.faces)

@@ -15,8 +15,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from vapdata.constants import INDEX_NAME
-from vapdata.index import ShardInfo, read_index, read_index_file
+from vapdata.index import ShardInfo, index_path, read_index, read_index_file
 from vapdata.shards.codecs import Chunk, ShardFormatError, decode_sample
 
 DEFAULT_SHARD_BYTES = 256 * 1024 * 1024
@@ -188,7 +187,7 @@ def iter_shard_samples(path: str | os.PathLike) -> Iterator[dict]:
 
 def indexed_shards(shards_dir: str | os.PathLike) -> dict[str, ShardInfo]:
     """Shard name -> its record in the index of ``shards_dir`` ({} without an index)."""
-    path = Path(shards_dir) / INDEX_NAME
+    path = index_path(shards_dir)
     if not path.is_file():
         return {}
     return {shard.name: shard for entry in read_index_file(path) for shard in entry.shards}
@@ -261,13 +260,16 @@ def session_shards(shards_dir: str | os.PathLike, session_ids: Sequence[str]) ->
     ]
 
 
-def chunk_at(shards_dir: str | os.PathLike, shard_names: Sequence[str], start_s: float) -> Chunk | None:
+def chunk_at(shards_dir: str | os.PathLike, shards: Sequence[ShardInfo], start_s: float) -> Chunk | None:
     """The decoded chunk of a session that starts at or before ``start_s`` and covers the
-    most after it (``shard_names``: the session's shards in order)."""
+    most after it (``shards``: the session's index records, in order; each shard checked
+    against its record)."""
     best = None
-    for chunk in iter_shard_chunks(Path(shards_dir) / name for name in shard_names):
-        if chunk.meta["start_s"] <= start_s or best is None:
-            best = chunk
-        else:
-            return best
+    for shard in shards:
+        for sample in iter_checked_samples(Path(shards_dir) / shard.name, shard):
+            chunk = decode_sample(sample)
+            if chunk.meta["start_s"] <= start_s or best is None:
+                best = chunk
+            else:
+                return best
     return best
