@@ -131,6 +131,7 @@ class CorpusBuild:
         self.index_path = out_dir / index_file_name(*part)
         self.report_path = out_dir / report_file_name(*part)
         self.finished_path = out_dir / finished_file_name(*part)
+        self.fingerprint = config.fingerprint()
         self.started = time.strftime("%Y-%m-%dT%H:%M:%S")
         self.records: list[dict] = []
         self.notes: list[str] = []
@@ -162,6 +163,9 @@ class CorpusBuild:
         self._write_report(finished=self.stop_reason is None)
         if self.stop_reason is None:
             self._write_marker()
+        return self._outcome()
+
+    def _outcome(self) -> BuildOutcome:
         return BuildOutcome(_sorted(self.records), self.index_path, self.report_path, self.stop_reason)
 
     def _finish(self, result: SessionResult | dict) -> None:
@@ -185,19 +189,25 @@ class CorpusBuild:
             self.stop_reason = reason
             log.error("stopping the build of %s: %s", self.out_dir, reason)
 
-    def _write_index(self) -> bool:
-        """Rewrite this build's index; False (and the build stops) when the disk is full."""
+    def _write_or_stop(self, path: Path, write: Callable[[], object]) -> bool:
+        """Run ``write`` (which writes ``path``); False (and the build stops) when the disk is full."""
         try:
-            write_index_file(self.index_path, list(self.own_index.values()))
+            write()
             return True
         except OSError as error:
             if not is_disk_full(error):
                 raise
-            self._stop(f"disk full while writing {self.index_path.name} ({error})")
+            self._stop(f"disk full while writing {path.name} ({error})")
             return False
 
+    def _write_index(self) -> bool:
+        """Rewrite this build's index; False (and the build stops) when the disk is full."""
+        return self._write_or_stop(
+            self.index_path, lambda: write_index_file(self.index_path, list(self.own_index.values()))
+        )
+
     def _write_report(self, finished: bool) -> None:
-        counts = {s: sum(r["status"] == s for r in self.records) for s in STATUSES}
+        outcome = self._outcome()
         report = {
             "tool_version": __version__,
             "started": self.started,
@@ -206,27 +216,17 @@ class CorpusBuild:
             "stop_reason": self.stop_reason,
             "notes": self.notes,
             "part": list(self.part),
-            "config_fingerprint": self.config.fingerprint(),
-            "summary": counts,
-            "sessions": _sorted(self.records),
+            "config_fingerprint": self.fingerprint,
+            "summary": {s: outcome.count(s) for s in STATUSES},
+            "sessions": outcome.records,
             **self.provenance,
         }
-        try:
-            _write_json(self.report_path, report)
-        except OSError as error:
-            if not is_disk_full(error):
-                raise
-            self._stop(f"disk full while writing {self.report_path.name} ({error})")
+        self._write_or_stop(self.report_path, lambda: _write_json(self.report_path, report))
 
     def _write_marker(self) -> None:
         """The ``build.finished`` marker; a full disk turns the build into a stopped one."""
-        try:
-            _write_json(self.finished_path, {"finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                                             "report": self.report_path.name})
-        except OSError as error:
-            if not is_disk_full(error):
-                raise
-            self._stop(f"disk full while writing {self.finished_path.name} ({error})")
+        marker = {"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "report": self.report_path.name}
+        if not self._write_or_stop(self.finished_path, lambda: _write_json(self.finished_path, marker)):
             self._write_report(finished=False)
 
     def _note_interrupted_build(self) -> None:
@@ -240,7 +240,7 @@ class CorpusBuild:
 
 
 def read_report(path: Path) -> dict | None:
-    """A build report (None when absent or unreadable)."""
+    """A build report or other JSON file of a build (None when absent or unreadable)."""
     try:
         return json.loads(path.read_text())
     except (FileNotFoundError, ValueError):

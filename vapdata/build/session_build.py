@@ -77,6 +77,7 @@ class SessionBuild:
         if self.timeline.n_frames == 0:
             raise SessionBuildError(f"no common span: stream durations {self.durations}")
         self.va = media.va(self.timeline.duration_s)
+        self.va_segments = self.va.to_json()
         self.storage = ChunkStorage(min(config.layout.chunk_frames, self.timeline.n_frames))
         self.audio: list[RollingBuffer] = []
         self.audio_stats: list[Callable[[], dict]] = []
@@ -86,6 +87,7 @@ class SessionBuild:
             self.audio_stats.append(stats)
         self.faces = self._face_buffers(self.timeline.n_frames, (0, 0))
         self.offsets = self._probe_offsets()
+        self.offsets_json = [o.to_json() for o in self.offsets]
         self.shifts = [o.shift_frames if config.av_shift else 0 for o in self.offsets]
         if any(self.shifts):
             self._apply_shifts()
@@ -97,10 +99,9 @@ class SessionBuild:
             spans = self.config.layout.chunks(self.timeline.n_frames)
             static = self._static_meta(len(spans))
             va_frames = self._va_frames()
-            segments = self.va.to_json()
             bar = tqdm(spans, desc=self.session.id, unit="chunk", leave=False, disable=not progress)
             for span in bar:
-                chunk = self._read_chunk(span, va_frames, segments, static)
+                chunk = self._read_chunk(span, va_frames, static)
                 writer.write(encode_sample(chunk, self.config.codec))
             for buffer in self.audio:
                 buffer.drain()  # read to the end so the level statistics cover the whole file
@@ -125,7 +126,7 @@ class SessionBuild:
             duration_s=timeline.duration_s,
             n_frames=timeline.n_frames,
             va_source=va.source,
-            va_segments=va.to_json(),
+            va_segments=self.va_segments,
             shards=[ShardInfo(s.name, s.sha256, s.bytes, s.samples) for s in shards],
             n_samples=sum(s.samples for s in shards),
             face_coverage=[float(f.get("coverage", 0.0)) for f in face_stats],
@@ -134,7 +135,7 @@ class SessionBuild:
             tool_version=__version__,
             extra={
                 "roles": [s.role for s in session.speakers],
-                "av_offsets": [o.to_json() for o in self.offsets],
+                "av_offsets": self.offsets_json,
                 "av_shift_frames": self.shifts,
                 "chunk_layout": self.config.layout.to_json(),
                 "crop": self.config.crop,
@@ -150,7 +151,7 @@ class SessionBuild:
             "timeline": timeline.to_json(),
             "audio": audio_stats,
             "faces": face_stats,
-            "av_offsets": [o.to_json() for o in self.offsets],
+            "av_offsets": self.offsets_json,
             "av_shift_frames": self.shifts,
             "va": {"source": va.source, "notes": list(getattr(va, "notes", []))},
             "samples": entry.n_samples,
@@ -216,12 +217,12 @@ class SessionBuild:
             "crop": crop_description(self.config.crop, detector.get("name", "")),
             "face_lookahead": self.config.face_lookahead,
             "face_codec": self.config.codec.to_json(),
-            "av_offsets": [o.to_json() for o in self.offsets],
+            "av_offsets": self.offsets_json,
             "av_shift_applied": [s / FRAME_HZ for s in self.shifts],
             "tool_version": __version__,
         }
 
-    def _read_chunk(self, span: ChunkSpan, va_frames: np.ndarray, segments: dict, static: dict) -> Chunk:
+    def _read_chunk(self, span: ChunkSpan, va_frames: np.ndarray, static: dict) -> Chunk:
         """Chunk ``span`` as views of the storage (both speakers' buffers advanced to it)."""
         first, last = span.sample_range(SAMPLE_RATE)
         for buffer in self.audio:
@@ -242,7 +243,7 @@ class SessionBuild:
             mask=np.stack(present, axis=1),
             boxes=self.storage.boxes(span.n_frames),
             va=va_frames[span.start_frame : span.end_frame],
-            va_segments=_segments_in(segments, span.start_s, span.end_s),
+            va_segments=_segments_in(self.va_segments, span.start_s, span.end_s),
             meta=meta,
         )
 
