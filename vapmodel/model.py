@@ -43,9 +43,9 @@ class ModelOutput:
     va_logits: Tensor  # (B, T, 2)
 
 
-def alibi_slopes(heads: int) -> Tensor:
+def alibi_slopes(heads: int) -> tuple[float, ...]:
     """Per-head ALiBi slopes 2^(-8 i / heads), i = 1 … heads (the geometric sequence of ALiBi)."""
-    return torch.tensor([2.0 ** (-8.0 * (i + 1) / heads) for i in range(heads)])
+    return tuple(2.0 ** (-8.0 * (i + 1) / heads) for i in range(heads))
 
 
 def attention_bias(
@@ -62,11 +62,15 @@ def attention_bias(
 
 @dataclass(frozen=True)
 class AttentionScope:
-    """What the inter-speaker attentions may see: ALiBi slopes within a context limit."""
+    """What the inter-speaker attentions may see: ALiBi slopes within a context limit.
 
-    slopes: Tensor
+    Non-causal, ``bias`` is the whole pass's :func:`attention_bias` (built once per forward).
+    """
+
+    slopes: tuple[float, ...]
     context_frames: int
     causal: bool
+    bias: Tensor | None = None
 
 
 class Attention(nn.Module):
@@ -93,8 +97,7 @@ class Attention(nn.Module):
         if scope.causal:
             out = cached_attention(self, q, k, v, scope.context_frames, slopes=scope.slopes, dropout=dropout)
         else:
-            bias = attention_bias(t, scope.slopes, scope.context_frames, False, q.device)
-            out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype), dropout_p=dropout)
+            out = F.scaled_dot_product_attention(q, k, v, attn_mask=scope.bias.to(q.dtype), dropout_p=dropout)
         return self.out_proj(out.transpose(1, 2).reshape(b, t, d))
 
 
@@ -153,7 +156,7 @@ class MMVAP(nn.Module):
             InterSpeakerLayer(dim, self.config.heads, self.config.ffn_mult, self.config.dropout)
             for _ in range(self.config.layers)
         )
-        self.register_buffer("slopes", alibi_slopes(self.config.heads), persistent=False)
+        self.slopes = alibi_slopes(self.config.heads)
         self.out_norm = nn.LayerNorm(dim)
         self.combine = nn.Linear(2 * dim, dim)
         self.vap_head = nn.Linear(dim, self.codec.n_classes)
@@ -191,7 +194,10 @@ class MMVAP(nn.Module):
         b, s = first.shape[:2]
         embeddings = encode_backbone(self.backbone, {k: v.flatten(0, 1) for k, v in features.items()})
         x = self.in_proj(embeddings).unflatten(0, (b, s))  # (B, 2, T, D)
-        scope = AttentionScope(self.slopes, self.context_frames, self.causal)
+        bias = None
+        if not self.causal:
+            bias = attention_bias(x.shape[2], torch.tensor(self.slopes), self.context_frames, False, x.device)
+        scope = AttentionScope(self.slopes, self.context_frames, self.causal, bias)
         for layer in self.layers:
             x = layer(x, scope)
         x = self.out_norm(x)

@@ -25,7 +25,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .streaming import active_stream, cumulative_mean, windowed_mean, with_history
+from .streaming import (
+    active_stream,
+    attention_mask,
+    cumulative_mean,
+    pad_time,
+    windowed_mean,
+    with_history,
+)
 
 __all__ = [
     "CausalConvMixin",
@@ -56,13 +63,6 @@ def causal_padding(kernel_size: int, stride: int = 1, dilation: int = 1) -> tupl
     span = dilation * (kernel_size - 1)
     left = max(span - (stride - 1), 0)
     return left, span - left
-
-
-def pad_time(x: Tensor, left: int, right: int = 0, dim: int = -1, value: float = 0.0) -> Tensor:
-    """Pad ``x`` along ``dim`` with ``left`` frames before and ``right`` frames after."""
-    dim = dim % x.dim()
-    pads = [0, 0] * (x.dim() - 1 - dim) + [left, right]
-    return F.pad(x, pads, value=value)
 
 
 class CausalConvMixin:
@@ -184,10 +184,7 @@ def causal_attention_mask(
     ``i - max_context`` frames (query i sees ``max_context + 1`` frames including itself).
     """
     index = torch.arange(size, device=device)
-    offset = index.view(1, -1) - index.view(-1, 1)  # key - query
-    forbidden = offset > 0
-    if max_context is not None:
-        forbidden |= offset < -max_context
+    forbidden = ~attention_mask(index, size, None if max_context is None else max_context + 1)
     if dtype == torch.bool:
         return forbidden
     return torch.zeros(size, size, device=device, dtype=dtype).masked_fill(forbidden, float("-inf"))

@@ -36,6 +36,7 @@ __all__ = [
     "cached_attention",
     "cumulative_mean",
     "multihead_attention",
+    "pad_time",
     "running_max",
     "set_context_frames",
     "windowed_max",
@@ -130,7 +131,7 @@ def with_history(key: Hashable, x: Tensor, dim: int, keep: int | None, fill: flo
     if state is None:
         if fill is None or not keep:
             return x
-        return _pad_front(x, dim, keep, fill)
+        return pad_time(x, keep, dim=dim, value=fill)
     if keep is None:
         raise ValueError(f"{_describe(key)} has no context limit: set one before streaming")
     if not keep:
@@ -138,14 +139,15 @@ def with_history(key: Hashable, x: Tensor, dim: int, keep: int | None, fill: flo
     history = state.history(key)
     if history is None:
         start = x.narrow(dim, 0, 0)
-        history = state.start_history(key, _History(start if fill is None else _pad_front(start, dim, keep, fill), dim))
+        history = state.start_history(key, _History(start if fill is None else pad_time(start, keep, dim=dim, value=fill), dim))
     return history.append(x, keep)
 
 
-def _pad_front(x: Tensor, dim: int, frames: int, fill: float) -> Tensor:
-    shape = list(x.shape)
-    shape[dim] = frames
-    return torch.cat([x.new_full(shape, fill), x], dim)
+def pad_time(x: Tensor, left: int, right: int = 0, dim: int = -1, value: float = 0.0) -> Tensor:
+    """Pad ``x`` along ``dim`` with ``left`` frames before and ``right`` frames after."""
+    dim = dim % x.dim()
+    pads = [0, 0] * (x.dim() - 1 - dim) + [left, right]
+    return F.pad(x, pads, value=value)
 
 
 def _describe(key: Hashable) -> str:
@@ -259,20 +261,20 @@ def cached_attention(
     v: Tensor,
     context: int | None,
     queries_per_key: int = 1,
-    slopes: Tensor | None = None,
+    slopes: tuple[float, ...] | None = None,
     dropout: float = 0.0,
 ) -> Tensor:
     """Causal attention of q (B, h, n, d) over k, v (B, h, m, d) within ``context`` key frames.
 
     The queries are the last ``m`` key frames (``n = m · queries_per_key`` queries: several
     queries per key frame, e.g. 50 Hz audio over 25 Hz video). Streaming, the keys and
-    values of the last ``context − 1`` earlier frames (the KV cache) come first.
+    values of the last ``context − 1`` earlier frames (the KV cache) come first. ``slopes``
+    (one per head, a tuple so that the step masks can be cached) add the ALiBi bias.
     """
     keep = None if context is None else context - 1
     k = with_history((key, "k"), k, dim=2, keep=keep)
     v = with_history((key, "v"), v, dim=2, keep=keep)
-    alibi = None if slopes is None else tuple(slopes.tolist())
-    mask = _step_mask(q.shape[2], k.shape[2], context, queries_per_key, alibi, q.device, q.dtype)
+    mask = _step_mask(q.shape[2], k.shape[2], context, queries_per_key, slopes, q.device, q.dtype)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
 
 
