@@ -163,10 +163,7 @@ def sinusoids(length: int, channels: int, max_timescale: float = 10_000.0) -> Te
 
 
 class MultiHeadAttention(nn.Module):
-    """Whisper's attention (``key`` has no bias); self-attention or attention to ``context``.
-
-    ``mask``: boolean, True where query i may attend to key j (broadcast over heads).
-    """
+    """Whisper's attention (``key`` has no bias); self-attention or attention to ``context``."""
 
     def __init__(self, width: int, heads: int) -> None:
         super().__init__()
@@ -179,19 +176,17 @@ class MultiHeadAttention(nn.Module):
     def _split_heads(self, x: Tensor) -> Tensor:
         return x.view(*x.shape[:2], self.heads, -1).transpose(1, 2)
 
-    def forward(self, x: Tensor, context: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, context: Tensor | None = None, causal: bool = False,
+                window: int | None = None, queries_per_key: int = 1) -> Tensor:
+        """Attention from ``x`` to ``context`` (default: ``x`` itself). Causal: to its last
+        ``window`` frames, ``queries_per_key`` frames of ``x`` per context frame; streaming,
+        over the cached keys and values of the earlier frames too."""
         source = x if context is None else context
         q, k, v = (self._split_heads(p) for p in (self.query(x), self.key(source), self.value(source)))
-        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.out(attended.transpose(1, 2).flatten(2))
-
-    def attend_causally(self, x: Tensor, window: int | None, context: Tensor | None = None, queries_per_key: int = 1) -> Tensor:
-        """Causal attention to the last ``window`` frames of ``context`` (default: ``x``
-        itself), ``queries_per_key`` frames of ``x`` per context frame; streaming, over the
-        cached keys and values of the earlier frames too."""
-        source = x if context is None else context
-        q, k, v = (self._split_heads(p) for p in (self.query(x), self.key(source), self.value(source)))
-        attended = cached_attention(self, q, k, v, window, queries_per_key)
+        if causal:
+            attended = cached_attention(self, q, k, v, window, queries_per_key)
+        else:
+            attended = F.scaled_dot_product_attention(q, k, v)
         return self.out(attended.transpose(1, 2).flatten(2))
 
 
@@ -208,7 +203,7 @@ class ResidualAttentionBlock(nn.Module):
     def forward(self, x: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
         """Full attention, or causal attention to the last ``window`` frames (None: all)."""
         h = self.attn_ln(x)
-        x = x + (self.attn.attend_causally(h, window) if causal else self.attn(h))
+        x = x + self.attn(h, causal=causal, window=window)
         return x + self.mlp(self.mlp_ln(x))
 
 

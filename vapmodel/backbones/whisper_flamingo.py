@@ -114,10 +114,7 @@ class GatedCrossAttentionBlock(nn.Module):
         """Audio frames x (B, 2T, width) attend to video (B, T, width): all of it, or (causal)
         the last ``window`` video frames up to their own."""
         h = self.gated_x_attn_ln(x)
-        if causal:
-            attended = self.gated_x_attn.attend_causally(h, window, video, TOKENS_PER_VIDEO_FRAME)
-        else:
-            attended = self.gated_x_attn(h, video)
+        attended = self.gated_x_attn(h, video, causal, window, TOKENS_PER_VIDEO_FRAME)
         x = x + self.attn_gate.tanh() * attended
         return x + self.ff_gate.tanh() * self.ff(self.ff_ln(x))
 
