@@ -32,21 +32,11 @@ class FrameInput:
 def step_frame(predictor: Any, frame: FrameInput) -> tuple[Any, np.ndarray]:
     """Step a :class:`~vapmodel.stream.StreamingPredictor` by one frame.
 
-    Returns the step's output and the face-present flags (2,) it used: those the
-    predictor reports (``out.mask``, e.g. from live tracking), else the input's.
+    Returns the step's output and the face-present flags (2,) it used (``out.mask``, e.g.
+    from live tracking).
     """
     if frame.frames is not None:
         out = predictor.step_frames(frame.audio, frame.frames)
     else:
         out = predictor.step(frame.audio, frame.faces, frame.mask)
-    return out, face_flags(out, frame)
-
-
-def face_flags(out: Any, frame: FrameInput) -> np.ndarray:
-    """Which speakers had a face in this step (2,) bool."""
-    reported = getattr(out, "mask", None)
-    if reported is not None:
-        return np.asarray(reported, bool).reshape(2)
-    if frame.faces is None:
-        return np.zeros(2, bool)
-    return np.ones(2, bool) if frame.mask is None else np.asarray(frame.mask, bool).reshape(2)
+    return out, np.asarray(out.mask, bool).reshape(2)

@@ -35,7 +35,7 @@ from vapdata.align import common_timeline
 from vapdata.constants import FRAME_HZ, SAMPLE_RATE, SAMPLES_PER_FRAME, SPEAKER_KEYS
 from vapdata.fsutil import atomic_write_bytes
 from vapdata.index import read_index
-from vapdata.media.audio import AudioReader, audio_info
+from vapdata.media.audio import AudioReader
 from vapdata.media.video import VideoError, iter_timeline_frames, probe_video
 from vapdata.session import Session
 from vapdata.shards import iter_shard_chunks
@@ -70,7 +70,10 @@ def recording_source(audio: Sequence[Path], video: Sequence[Path | None] = (), n
     if len(audio) not in (1, 2) or len(video) != 2:
         raise PredictInputError("give --audio A.wav [B.wav] (one stereo file or one per speaker) and --video A.mp4 B.mp4")
     readers = _audio_readers(audio)
-    durations = {f"audio_{key}": _audio_duration(path) for key, path in zip(SPEAKER_KEYS, audio)}
+    durations = {  # a stereo file's duration counts once
+        f"audio_{key}": reader.info.frames / reader.info.samplerate
+        for key, reader in zip(SPEAKER_KEYS, readers[: len(audio)])
+    }
     for key, path in zip(SPEAKER_KEYS, video):
         if path is not None:
             durations[f"video_{key}"] = _video_info(path).duration_s
@@ -111,30 +114,21 @@ def _audio_readers(paths: list[Path]) -> list[AudioReader]:
     """Two mono 16 kHz readers: the channels of one stereo file, or one (mixed-down) file each."""
     if len(paths) == 2:
         return [_reader(path) for path in paths]
-    channels = _checked_info(paths[0]).channels
+    left = _reader(paths[0], 0)
+    channels = left.info.channels
     if channels != 2:
         raise PredictInputError(
             f"{paths[0]} has {channels} channel(s): a single --audio file must be stereo "
             "(speaker A left, B right); otherwise pass one file per speaker: --audio A.wav B.wav"
         )
-    return [_reader(paths[0], channel) for channel in (0, 1)]
+    return [left, _reader(paths[0], 1)]
 
 
 def _reader(path: Path, channel: int | None = None) -> AudioReader:
-    _checked_info(path)
-    return AudioReader(path, SAMPLE_RATE, channel=channel)
-
-
-def _checked_info(path: Path) -> Any:
     try:
-        return audio_info(path)
+        return AudioReader(path, SAMPLE_RATE, channel=channel)
     except (RuntimeError, OSError) as error:  # soundfile's LibsndfileError is a RuntimeError
         raise PredictInputError(f"{path}: cannot read it as audio ({error}); give a WAV/FLAC/OGG file") from None
-
-
-def _audio_duration(path: Path) -> float:
-    info = _checked_info(path)
-    return info.frames / info.samplerate
 
 
 def _video_info(path: Path) -> Any:

@@ -286,21 +286,17 @@ class StreamServer:
 
 def predictor_factory(run_dir: Path, weights: str = "best", threads: int = 1) -> tuple[Callable[[], Any], dict[str, Any]]:
     """Per-client predictors over one copy of the run's weights, and what the hello says about the model."""
-    import torch
-
     from vapmodel.runs import RunError
-    from vapmodel.stream import StreamingError, StreamingPredictor
+    from vapmodel.stream import StreamingError, load_predictor
 
-    torch.set_num_threads(threads)
     try:
-        base = StreamingPredictor.from_run(run_dir, weights=weights)
+        base = load_predictor(run_dir, weights, threads)
     except (RunError, StreamingError) as error:
         raise ServeError(str(error)) from None
-    new_stream = getattr(base, "new_stream", None) or (lambda: StreamingPredictor(base.model))
     config = base.model.config
     info = {"model": {"run": Path(run_dir).name, "weights": weights, "causal": base.model.causal,
                       "modality": config.modality, "backbone": type(base.model.backbone).__name__}}  # fmt: skip
-    return new_stream, info
+    return base.new_stream, info
 
 
 async def _fail(connection: ServerConnection, code: str, message: str, close_code: int) -> None:

@@ -37,7 +37,7 @@ from vapmodel.model import MMVAP
 from vapmodel.objective import p_now_p_future
 from vapmodel.runs import load_run
 
-__all__ = ["StepOutput", "StreamingError", "StreamingPredictor", "prepare_model"]
+__all__ = ["StepOutput", "StreamingError", "StreamingPredictor", "load_predictor", "prepare_model"]
 
 N_SPEAKERS = 2
 _PREPARED = "_prepared_for_streaming"  # set on the copies prepare_model makes
@@ -235,6 +235,16 @@ class StreamingPredictor:
             faces_t = faces_t.clone()
             faces_t[absent] = NO_FACE_GREY
         return faces_t.to(self._device), present
+
+
+def load_predictor(run_dir: str | Path, weights: str = "best", threads: int = 1) -> StreamingPredictor:
+    """The streaming predictor of a trained run, stepping on ``threads`` torch CPU threads.
+
+    Raises :class:`~vapmodel.runs.RunError` (no such run or weights) or
+    :class:`StreamingError` (a run that cannot stream); callers word them for their users.
+    """
+    torch.set_num_threads(threads)
+    return StreamingPredictor.from_run(run_dir, weights=weights)
 
 
 def _find_build_config(run_dir: Path, info: dict) -> dict | None:

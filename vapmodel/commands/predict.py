@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
     from vapmodel.predict import PredictInputError, check_table_path, predict_source, write_table
     from vapmodel.predicted_events import moments_report, run_thresholds
     from vapmodel.reports import write_json
-    from vapmodel.stream import StreamingError
+    from vapmodel.runs import RunError
+    from vapmodel.stream import StreamingError, load_predictor
 
     try:
         check_table_path(args.out)
@@ -57,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         for warning in source.warnings:
             print(f"warning: {warning}")
         table = predict_source(predictor, source, progress=not args.no_progress)
-    except (PredictInputError, StreamingError) as error:  # e.g. videos, but no build config for the tracker
+    except (PredictInputError, RunError, StreamingError) as error:  # e.g. videos, but no build config for the tracker
         raise CommandError(f"{args.checkpoint}: {error}" if isinstance(error, StreamingError) else str(error)) from None
     write_table(table, args.out)
     print(f"{len(table)} frames ({len(table) / table.frame_hz:.1f} s) of {source.name}: {args.out}")
@@ -90,23 +91,6 @@ def frame_source(args: argparse.Namespace):
     if not args.session:
         raise CommandError(f"--shards {args.shards} needs --session ID (see `vapdata inspect {args.shards}`)")
     return shard_source(args.shards, args.session)
-
-
-def load_predictor(run_dir: Path, weights: str, threads: int | None):
-    """The run's streaming predictor; a run that cannot stream is a one-line error."""
-    import torch
-
-    from vapmodel.runs import RunError
-    from vapmodel.stream import StreamingError, StreamingPredictor
-
-    if threads:
-        torch.set_num_threads(threads)
-    try:
-        return StreamingPredictor.from_run(run_dir, weights=weights)
-    except RunError as error:
-        raise CommandError(str(error)) from None
-    except StreamingError as error:
-        raise CommandError(f"{run_dir}: {error}") from None
 
 
 def draw_timeline(table, report: dict, title: str, out: Path) -> None:
