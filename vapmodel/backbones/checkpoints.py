@@ -139,9 +139,10 @@ def load_checkpoint(path: str | Path) -> Any:
     try:
         if path.suffix == ".safetensors":
             return _load_safetensors(path)
-        if _is_torchscript(path):
+        is_zip = zipfile.is_zipfile(path)
+        if is_zip and _is_torchscript(path):
             return _load_torchscript(path)
-        return _load_pickle(path)
+        return _load_pickle(path, is_zip)
     except CheckpointError:
         raise
     except pickle.UnpicklingError as error:
@@ -179,9 +180,7 @@ def _load_safetensors(path: Path) -> dict[str, Tensor]:
 
 
 def _is_torchscript(path: Path) -> bool:
-    """A zip archive written by ``torch.jit.save`` (it has ``constants.pkl``; torch.save's has not)."""
-    if not zipfile.is_zipfile(path):
-        return False
+    """Whether the zip archive was written by ``torch.jit.save`` (it has ``constants.pkl``; torch.save's has not)."""
     with zipfile.ZipFile(path) as archive:
         return any(name.rsplit("/", 1)[-1] == "constants.pkl" for name in archive.namelist())
 
@@ -196,7 +195,7 @@ def _load_torchscript(path: Path) -> dict[str, Tensor]:
     return dict(torch.jit.load(str(path), map_location="cpu").state_dict())
 
 
-def _load_pickle(path: Path) -> Any:
+def _load_pickle(path: Path, is_zip: bool) -> Any:
     """``torch.load(weights_only=True)`` with a stand-in for every global outside its allow-list.
 
     PyTorch's unpickler cannot fill a stand-in with dict or list items (a Lightning
@@ -204,7 +203,6 @@ def _load_pickle(path: Path) -> Any:
     instead, which resolves only the globals PyTorch accepts in this file. Files naming
     ``os``/``sys`` globals are refused, never retried.
     """
-    is_zip = zipfile.is_zipfile(path)
     names = _zip_globals(path) if is_zip else _legacy_globals(path)
     # legacy files: PyTorch's own allowed globals take precedence over stand-ins
     unsafe = set(torch.serialization.get_unsafe_globals_in_checkpoint(path)) if is_zip else names
