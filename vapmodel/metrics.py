@@ -40,12 +40,10 @@ def binary_metrics(
     Per-class accuracy is the recall of that class (label 0 first); balanced accuracy is
     their mean. Empty input gives NaN scores with support [0, 0].
     """
-    labels_t = torch.as_tensor(np.asarray(labels), dtype=torch.int64)
-    support = [int((labels_t == c).sum()) for c in (0, 1)]
-    if len(labels_t) == 0:
+    labels_t, support, decided = _labels_and_decisions(preds, labels, threshold)
+    if decided is None:
         nan = float("nan")
         return _metric_dict(threshold, nan, [nan, nan], nan, nan, nan, support)
-    decided = _decide(preds, threshold)
     per_class = multiclass_recall(decided, labels_t, num_classes=2, average="none")
     per_class = [float(x) if n else float("nan") for x, n in zip(per_class, support)]
     return _metric_dict(
@@ -69,12 +67,10 @@ def per_class_metrics(
 
     A class without samples, or never predicted, has NaN where its score is undefined.
     """
-    labels_t = torch.as_tensor(np.asarray(labels), dtype=torch.int64)
-    support = [int((labels_t == c).sum()) for c in (0, 1)]
-    if len(labels_t) == 0:
+    labels_t, support, decided = _labels_and_decisions(preds, labels, threshold)
+    if decided is None:
         return {name: {"precision": float("nan"), "recall": float("nan"), "f1": float("nan"), "support": 0}
                 for name in names}  # fmt: skip
-    decided = _decide(preds, threshold)
     predicted = [int((decided == c).sum()) for c in (0, 1)]
     scores = {kind: fn(decided, labels_t, num_classes=2, average="none").tolist()
               for kind, fn in (("precision", multiclass_precision), ("recall", multiclass_recall),
@@ -132,6 +128,15 @@ def event_metric_table(
             for name, samples in test.items()
         }
     return table
+
+
+def _labels_and_decisions(
+    preds: Sequence[float] | np.ndarray, labels: Sequence[int] | np.ndarray, threshold: float
+) -> tuple[torch.Tensor, list[int], torch.Tensor | None]:
+    """Labels as a tensor, the support of each class, and the 0/1 decisions (None without samples)."""
+    labels_t = torch.as_tensor(np.asarray(labels), dtype=torch.int64)
+    support = [int((labels_t == c).sum()) for c in (0, 1)]
+    return labels_t, support, _decide(preds, threshold) if len(labels_t) else None
 
 
 def _decide(preds: Sequence[float] | np.ndarray, threshold: float) -> torch.Tensor:
