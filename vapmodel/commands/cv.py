@@ -13,7 +13,7 @@ import argparse
 from pathlib import Path
 
 from vapdata.cliutil import CommandError, existing_dir, positive_int
-from vapmodel.commands.train import add_config_arguments, check_shards, load_run_config
+from vapmodel.commands.train import add_config_arguments, check_shards, load_run_config, run_errors
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,7 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vapdata.splits import SplitError, load_splits
-    from vapmodel.config import ConfigError
 
     check_shards(args.shards)
     config = load_run_config(args, args.config)
@@ -39,14 +38,11 @@ def run(args: argparse.Namespace) -> int:
             f"splits.json has {available} fold(s), {args.folds} requested: "
             f"run `vapdata splits --shards {args.shards} --folds {args.folds}`"
         )
-    from vapdata.shards import ShardFormatError
-    from vapmodel.backbones.checkpoints import CheckpointError
     from vapmodel.cv import cross_validate
-    from vapmodel.runs import RunError, SelectionError
 
     try:
         cross_validate(config, args.shards, args.out, args.folds, progress=not args.no_progress)
-    except (SplitError, SelectionError, RunError, ConfigError, ShardFormatError, CheckpointError) as error:
+    except run_errors() as error:
         raise CommandError(str(error)) from None
     print((args.out / "cv.md").read_text())
     print(f"cross-validation: {args.out / 'cv.json'} and {args.out / 'cv.md'}")

@@ -32,14 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapdata.shards import ShardFormatError
-    from vapdata.splits import SplitError
-    from vapmodel.backbones.checkpoints import CheckpointError
-    from vapmodel.commands.train import check_shards
-    from vapmodel.config import ConfigError
+    from vapmodel.commands.train import check_shards, run_errors
     from vapmodel.evaluate import evaluate_run
     from vapmodel.reports import markdown_table, write_json, write_text
-    from vapmodel.runs import RunError, SelectionError
 
     check_shards(args.shards, need_splits=args.split != "all")
     out = args.out or args.checkpoint / f"eval_{args.split}.json"
@@ -47,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
         report = evaluate_run(args.checkpoint, args.shards, args.split, args.fold, args.weights,
                               tune=not args.no_tune, progress=not args.no_progress,
                               corpora=args.corpus, languages=args.languages)  # fmt: skip
-    except (SplitError, SelectionError, RunError, ConfigError, ShardFormatError, CheckpointError) as error:
+    except run_errors() as error:
         raise CommandError(str(error)) from None
     write_json(out, report)
     meta = report["meta"]

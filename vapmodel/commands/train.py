@@ -70,13 +70,24 @@ def check_shards(shards: Path, need_splits: bool = True) -> None:
         raise CommandError(f"{shards} has no {SPLITS_NAME}: run `vapdata splits --shards {shards}` first")
 
 
-def run(args: argparse.Namespace) -> int:
+def run_errors() -> tuple[type[Exception], ...]:
+    """The errors of training and evaluation a command reports as one line (imported here: they pull in torch)."""
+    from vapdata.shards import ShardFormatError
+    from vapdata.splits import SplitError
+    from vapmodel.backbones.checkpoints import CheckpointError
     from vapmodel.config import ConfigError
+    from vapmodel.runs import RunError, SelectionError
+
+    return SplitError, SelectionError, RunError, ConfigError, ShardFormatError, CheckpointError
+
+
+def run(args: argparse.Namespace) -> int:
+    from vapmodel.runs import CONFIG_FILE
 
     if args.resume is not None:
-        config_source, run_dir = args.resume / "config.yaml", args.resume
+        config_source, run_dir = args.resume / CONFIG_FILE, args.resume
         if not config_source.is_file():
-            raise CommandError(f"{args.resume} is not a run directory (no config.yaml)")
+            raise CommandError(f"{args.resume} is not a run directory (no {CONFIG_FILE})")
         if args.backbone or args.config:
             raise CommandError("--resume continues a run with its own config.yaml: drop --backbone/--config")
     else:
@@ -86,17 +97,13 @@ def run(args: argparse.Namespace) -> int:
     if shards is None:
         raise CommandError("--shards DIR is required (the output folder of `vapdata build`)")
     check_shards(shards)
-    if args.resume is None and (run_dir / "config.yaml").exists():
+    if args.resume is None and (run_dir / CONFIG_FILE).exists():
         raise CommandError(f"{run_dir} already holds a run: pass --resume {run_dir} or choose another --out")
-    from vapdata.shards import ShardFormatError
-    from vapdata.splits import SplitError
-    from vapmodel.backbones.checkpoints import CheckpointError
-    from vapmodel.runs import RunError, SelectionError
     from vapmodel.train import train
 
     try:
         train(config, shards, run_dir, resume=args.resume is not None, progress=not args.no_progress)
-    except (SplitError, SelectionError, RunError, ConfigError, ShardFormatError, CheckpointError) as error:
+    except run_errors() as error:
         raise CommandError(str(error)) from None
     print(f"run: {run_dir} (best.safetensors, last.safetensors, config.yaml, logs/)")
     return 0
@@ -104,9 +111,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _recorded_shards(run_dir: Path) -> Path | None:
     """The shard directory a run was trained on (from its run.json), if recorded."""
-    import json
+    from vapmodel.runs import INFO_FILE, read_run_info
 
-    from vapmodel.runs import INFO_FILE
-
-    info = run_dir / INFO_FILE
-    return Path(json.loads(info.read_text())["shards"]) if info.is_file() else None
+    return Path(read_run_info(run_dir)["shards"]) if (run_dir / INFO_FILE).is_file() else None
