@@ -23,11 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vapdata.shards import iter_shard_chunks
 from vapmodel.cache import prepared_model
 from vapmodel.config import load_config
 from vapmodel.evaluate import WindowPlan, predict_session
-from vapmodel.inference import predict_session_once
+from vapmodel.inference import predict_session_once, session_chunks
 from vapmodel.runs import select_sessions
 
 
@@ -61,7 +60,7 @@ def main() -> None:
     difference = 0.0
     with torch.no_grad():
         for entry in entries:
-            chunks = list(iter_shard_chunks([args.shards / s.name for s in entry.shards]))
+            chunks = list(session_chunks(args.shards, entry))
             window_s, window_cpu, windows = timed(predict_session, model, chunks, plan, config.eval.batch_size)
             chunk_s, chunk_cpu, once = timed(predict_session_once, model, chunks, plan.context)
             seconds["window"] += window_s

@@ -22,7 +22,6 @@ fingerprints differ, with a message naming the difference: never used silently.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 from collections.abc import Iterable
@@ -35,21 +34,21 @@ from typing import Any
 import numpy as np
 import torch
 
-from vapdata.fsutil import atomic_write_bytes
 from vapdata.index import IndexEntry, read_index
 from vapdata.shards import SessionShardWriter, decode_sample, file_sha256, iter_shard_samples
-from vapdata.shards.codecs import ChunkFrames, decode_audio
+from vapdata.shards.codecs import ChunkFrames, decode_audio, npy_array, npy_bytes
 from vapmodel.config import Config, ConfigError
-from vapmodel.data import WindowSpec, audio_channels_first
+from vapmodel.data import WindowSpec
 from vapmodel.frontend import (
     WindowFeatures,
-    frontend_frames,
+    chunk_input_features,
     frontend_parameters,
     has_frontend,
     lead_frames,
+    pop_frontend_frames,
 )
 from vapmodel.model import MMVAP, build_model
-from vapmodel.runs import shard_urls
+from vapmodel.runs import shard_urls, write_json_file
 
 CACHE_FORMAT = 1
 CACHE_INFO = "cache.json"
@@ -171,12 +170,6 @@ def cached_urls(cache_dir: Path, info: dict[str, Any], entries: Iterable[IndexEn
 # --------------------------------------------------------------------------- samples
 
 
-def _npy(array: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
-    return buffer.getvalue()
-
-
 def to_storage(value: torch.Tensor, dtype: str) -> np.ndarray:
     """A float tensor as stored: float16/float32 arrays, bfloat16 as its uint16 bit pattern."""
     if dtype == "bfloat16":
@@ -196,7 +189,7 @@ def cached_sample(source: dict, features: dict[str, torch.Tensor], dtype: str) -
     sample: dict[str, bytes | str] = {"__key__": source["__key__"]}
     sample.update({member: source[member] for member in COPIED_MEMBERS})
     for name, value in features.items():
-        sample[f"{FEATURE_PREFIX}{name}.npy"] = _npy(to_storage(value, dtype))
+        sample[f"{FEATURE_PREFIX}{name}.npy"] = npy_bytes(to_storage(value, dtype))
     return sample
 
 
@@ -208,15 +201,15 @@ class CachedSampleDecoder:
 
     def __call__(self, sample: dict) -> CachedChunk:
         features = {
-            name[len(FEATURE_PREFIX) : -len(".npy")]: from_storage(np.load(io.BytesIO(data), allow_pickle=False), self.dtype)
+            name[len(FEATURE_PREFIX) : -len(".npy")]: from_storage(npy_array(data), self.dtype)
             for name, data in sample.items() if name.startswith(FEATURE_PREFIX)
         }  # fmt: skip
         return CachedChunk(
             key=str(sample["__key__"]),
             audio=decode_audio(sample["audio.flac"]),
             frontend=features,
-            mask=np.load(io.BytesIO(sample["mask.npy"]), allow_pickle=False),
-            va=np.load(io.BytesIO(sample["va.npy"]), allow_pickle=False),
+            mask=npy_array(sample["mask.npy"]),
+            va=npy_array(sample["va.npy"]),
             meta=json.loads(sample["meta.json"]),
         )
 
@@ -224,11 +217,7 @@ class CachedSampleDecoder:
 @torch.no_grad()
 def chunk_frontend(model: MMVAP, chunk: Any) -> dict[str, torch.Tensor]:
     """Frontend outputs (2, F, C) of every frame of a decoded chunk, computed over the chunk."""
-    audio = torch.from_numpy(audio_channels_first(chunk.audio))[None]
-    faces = torch.from_numpy(np.ascontiguousarray(chunk.faces))[None]
-    features = model.input_features(audio, faces)
-    inputs = {key: features[key].flatten(0, 1) for key in model.backbone.frontend_inputs}
-    return frontend_frames(model.backbone, inputs)
+    return pop_frontend_frames(model.backbone, chunk_input_features(model, chunk))
 
 
 # --------------------------------------------------------------------------- building
@@ -273,28 +262,24 @@ def prepared_model(config: Config) -> MMVAP:
     return build_model(config).eval()
 
 
-def write_cache_info(out: Path, info: dict[str, Any]) -> None:
-    atomic_write_bytes(Path(out) / CACHE_INFO, (json.dumps(info, indent=2) + "\n").encode())
-
-
 def start_cache(out: Path, key: dict[str, Any], dtype: str, overwrite: bool) -> dict[str, Any]:
     """The cache info to continue: an existing one with the same key (resume), or a new one."""
     path = Path(out) / CACHE_INFO
-    if path.is_file() and not overwrite:
+    if path.is_file():
         info = json.loads(path.read_text())
-        differ = key_differences(info.get("key", {}), key) + (["dtype"] if info.get("dtype") != dtype else [])
-        if differ:
-            raise CacheError(
-                f"{out} holds a cache for another setup ({', '.join(differ)} differ): "
-                "choose another --out or pass --overwrite"
-            )
-        return info
-    if overwrite and path.is_file():
-        for record in json.loads(path.read_text()).get("sessions", {}).values():
+        if not overwrite:
+            differ = key_differences(info.get("key", {}), key) + (["dtype"] if info.get("dtype") != dtype else [])
+            if differ:
+                raise CacheError(
+                    f"{out} holds a cache for another setup ({', '.join(differ)} differ): "
+                    "choose another --out or pass --overwrite"
+                )
+            return info
+        for record in info.get("sessions", {}).values():
             for shard in record["cache_shards"]:
                 (Path(out) / shard).unlink(missing_ok=True)
     info = {"key": key, "dtype": dtype, "sessions": {}}
-    write_cache_info(out, info)
+    write_json_file(path, info)
     return info
 
 
@@ -322,7 +307,7 @@ def build_cache(
     bar = tqdm(total=sum(e.n_frames for e in todo), unit="frame", desc="cache", disable=not progress)
     for entry, record in _run_sessions(model, config, shards_dir, todo, out, dtype, jobs):
         info["sessions"][entry.id] = record
-        write_cache_info(out, info)
+        write_json_file(out / CACHE_INFO, info)
         bar.update(entry.n_frames)
     bar.close()
     return {"sessions": len(entries), "computed": len(todo), "skipped": len(entries) - len(todo), "out": str(out)}
@@ -357,10 +342,17 @@ def run_cache(model: MMVAP, config: Config, entries: Iterable[IndexEntry]) -> tu
 def stream_inputs(
     model: MMVAP, config: Config, shards_dir: Path, entries: list[IndexEntry], spec: WindowSpec
 ) -> dict[str, Any]:
+    """:func:`window_inputs` with the config's feature cache, checked here (:func:`run_cache`)."""
+    return window_inputs(model, shards_dir, entries, spec, run_cache(model, config, entries))
+
+
+def window_inputs(
+    model: MMVAP, shards_dir: Path, entries: list[IndexEntry], spec: WindowSpec,
+    cache: tuple[Path, dict[str, Any]] | None,
+) -> dict[str, Any]:
     """The :class:`~vapmodel.data.WindowStream` arguments that pick a run's windows: from the
-    feature cache when ``data.feature_cache`` is set, else from the shards (with the
-    frontend's lead-in), and the model's loader-side features."""
-    cache = run_cache(model, config, entries)
+    feature ``cache`` (a checked (folder, info) of :func:`run_cache`) if given, else from the
+    shards (with the frontend's lead-in), and the model's loader-side features."""
     common = {"spec": replace(spec, lead_frames=lead_frames(model.backbone)), "features_fn": WindowFeatures(model)}
     if cache is None:
         return {"urls": shard_urls(shards_dir, entries), **common}

@@ -27,16 +27,22 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from vapdata.constants import SAMPLES_PER_FRAME
 from vapdata.events import EVENT_TYPES, EventSamples, balance_events, event_samples, extract_events
 from vapdata.index import IndexEntry
-from vapdata.shards import Chunk, iter_shard_chunks
+from vapdata.shards import Chunk
 from vapmodel.cache import run_cache
 from vapmodel.config import Config
 from vapmodel.data import audio_channels_first
-from vapmodel.inference import SessionOutput, blank_output, chunk_targets, predict_sessions_once
+from vapmodel.inference import (
+    SessionOutput,
+    blank_output,
+    chunk_targets,
+    predict_sessions,
+    predict_sessions_once,
+    session_chunks,
+)
 from vapmodel.metrics import FIXED_THRESHOLD, binary_metrics, per_class_metrics, tuned_thresholds
 from vapmodel.model import MMVAP
 from vapmodel.objective import p_now_p_future
@@ -150,14 +156,10 @@ def session_outputs(
     if plan.lookahead is None:
         yield from predict_sessions_once(model, shards_dir, entries, plan.context, cache, progress)
         return
-    was_training = model.training
-    model.eval()
-    try:
-        for entry in tqdm(entries, desc="sessions", unit="session", disable=not progress):
-            paths = [Path(shards_dir) / s.name for s in entry.shards]
-            yield predict_session(model, iter_shard_chunks(paths), plan, config.eval.batch_size)
-    finally:
-        model.train(was_training)
+    yield from predict_sessions(
+        model, entries, lambda entry: predict_session(model, session_chunks(shards_dir, entry), plan, config.eval.batch_size),
+        progress,
+    )
 
 
 # --- samples under both protocols --------------------------------------------------------
@@ -208,6 +210,15 @@ def collect_samples(
                 for name in EVENT_TYPES:
                     groups[protocol].setdefault(key, {}).setdefault(name, []).append(samples[protocol][name])
     return GroupedSamples(groups, balance_seed)
+
+
+def scored_samples(
+    model: MMVAP, config: Config, shards_dir: Path, entries: list[IndexEntry], cache: Any = None,
+    progress: bool = True,
+) -> GroupedSamples:
+    """Event samples of the sessions' outputs (:func:`session_outputs`), grouped as scored."""
+    outputs = session_outputs(model, config, shards_dir, entries, cache, progress)
+    return collect_samples(outputs, config.data.frame_hz, config.train.seed, config.eval.balance_seed)
 
 
 # --- scores --------------------------------------------------------------------------------
@@ -261,13 +272,21 @@ class Scoring:
     config: Config
     info: dict[str, Any]
     progress: bool = True
+    cache: tuple[Path, dict[str, Any]] | None = None  # checked by check_cache, for the run's own shards
+
+    def own_shards(self, shards_dir: Path) -> bool:
+        """Whether these are the shards the run was trained on (the only ones its feature cache holds)."""
+        run_shards = self.info.get("shards")
+        return bool(run_shards) and Path(shards_dir).resolve() == Path(run_shards).resolve()
+
+    def check_cache(self, sources: list[tuple[Path, list[IndexEntry]]]) -> None:
+        """Check the config's feature cache once for every session scored from the run's own shards."""
+        entries = [e for shards_dir, part in sources if self.own_shards(shards_dir) for e in part]
+        self.cache = run_cache(self.model, self.config, entries) if entries else None
 
     def samples(self, shards_dir: Path, entries: list[IndexEntry]) -> GroupedSamples:
-        run_shards = self.info.get("shards")
-        own = bool(run_shards) and Path(shards_dir).resolve() == Path(run_shards).resolve()
-        cache = run_cache(self.model, self.config, entries) if own else None
-        outputs = session_outputs(self.model, self.config, shards_dir, entries, cache, self.progress)
-        return collect_samples(outputs, self.config.data.frame_hz, self.config.train.seed, self.config.eval.balance_seed)
+        cache = self.cache if self.own_shards(shards_dir) else None
+        return scored_samples(self.model, self.config, shards_dir, entries, cache, self.progress)
 
 
 def evaluate_run(
@@ -291,8 +310,9 @@ def evaluate_run(
     if not test_entries:
         raise SelectionError(f"no {split} sessions in fold {fold} of {shards_dir} for corpora {corpora or 'all'} "
                              f"and languages {languages or 'all'}")  # fmt: skip
-    test = scoring.samples(shards_dir, test_entries)
     tuned_on = tuning_source(shards_dir, split, fold, corpora, languages, config, info) if tune and split != "val" else None
+    scoring.check_cache([(shards_dir, test_entries), *([tuned_on] if tuned_on else [])])
+    test = scoring.samples(shards_dir, test_entries)
     thresholds = tune_on(scoring.samples(*tuned_on)) if tuned_on else None
     report: dict[str, Any] = metric_report(test, thresholds)
     report["meta"] = report_meta(scoring, run_dir, shards_dir, split, fold, weights, test_entries, thresholds, tuned_on)

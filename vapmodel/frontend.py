@@ -18,11 +18,15 @@ the cache compute the same losses.
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from vapdata.constants import CROP_SIZE
 from vapmodel.backbones.base import Backbone
+from vapmodel.data import audio_channels_first
 
 LEAD_KEY = "frontend_lead"  # per-sample number of real lead-in frames (B,) or (B, 2)
 
@@ -79,6 +83,20 @@ def frontend_frames(backbone: Backbone, inputs: dict[str, Tensor], block_frames:
         out = backbone.frontend(**{k: v[:, first : start + block_frames] for k, v in inputs.items()})
         parts.append({name: value[:, start - first :] for name, value in out.items()})
     return {name: torch.cat([part[name] for part in parts], dim=1) for name in parts[0]}
+
+
+def chunk_input_features(model: nn.Module, chunk: Any, device: torch.device | None = None) -> dict[str, Tensor]:
+    """``model.input_features`` (1, 2, F, …) of a whole decoded chunk, on ``device``."""
+    audio = torch.from_numpy(audio_channels_first(chunk.audio))[None].to(device)
+    faces = torch.from_numpy(np.ascontiguousarray(chunk.faces))[None].to(device)
+    return model.input_features(audio, faces)
+
+
+def pop_frontend_frames(backbone: Backbone, features: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Frontend outputs (2, F, C) of a chunk's input features (:func:`frontend_frames`); the
+    frontend inputs are removed from ``features``."""
+    inputs = {key: features.pop(key).flatten(0, 1) for key in backbone.frontend_inputs}
+    return frontend_frames(backbone, inputs)
 
 
 def encode(backbone: Backbone, features: dict[str, Tensor]) -> Tensor:

@@ -19,7 +19,7 @@ same per-chunk values.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,13 +29,19 @@ import torch
 from tqdm import tqdm
 
 from vapdata.index import IndexEntry
-from vapdata.shards import iter_shard_chunks, iter_shard_samples
+from vapdata.shards import iter_shard_chunks
 from vapmodel.cache import CachedSampleDecoder, cached_urls
 from vapmodel.config import ConfigError
-from vapmodel.data import audio_channels_first
-from vapmodel.frontend import WindowFeatures, frontend_frames, has_frontend
+from vapmodel.data import audio_channels_first, decode_chunks
+from vapmodel.frontend import (
+    WindowFeatures,
+    chunk_input_features,
+    has_frontend,
+    pop_frontend_frames,
+)
 from vapmodel.model import MMVAP
 from vapmodel.objective import p_now_p_future
+from vapmodel.runs import shard_urls
 
 
 @dataclass
@@ -70,18 +76,15 @@ def chunk_targets(chunks: list[Any], context: int, lookahead: int = 0) -> list[t
 def chunk_features(model: MMVAP, chunk: Any, device: torch.device) -> dict[str, torch.Tensor]:
     """Model features (1, 2, F, …) of a whole chunk, the frontend's outputs already computed
     (or taken from a cached chunk)."""
-    audio = torch.from_numpy(audio_channels_first(chunk.audio))[None].to(device)
     cached = getattr(chunk, "frontend", None)
     if cached is not None:
+        audio = torch.from_numpy(audio_channels_first(chunk.audio))[None].to(device)
         frontend = {name: torch.from_numpy(np.ascontiguousarray(v))[None].to(device) for name, v in cached.items()}
         return WindowFeatures(model)(audio, frontend=frontend)
-    faces = torch.from_numpy(np.ascontiguousarray(chunk.faces))[None].to(device)
-    features = model.input_features(audio, faces)
-    backbone = model.backbone
-    if not has_frontend(backbone):
+    features = chunk_input_features(model, chunk, device)
+    if not has_frontend(model.backbone):
         return features
-    inputs = {key: features.pop(key).flatten(0, 1) for key in backbone.frontend_inputs}
-    outputs = frontend_frames(backbone, inputs)
+    outputs = pop_frontend_frames(model.backbone, features)
     return {**features, **{name: value.unflatten(0, (1, 2)) for name, value in outputs.items()}}
 
 
@@ -116,13 +119,23 @@ def session_chunks(shards_dir: Path, entry: IndexEntry, cache: Any = None) -> It
     """Decoded chunks of one session: from its shards, or from the feature cache
     (``cache``: a (folder, info) pair from :func:`vapmodel.cache.check_cache`)."""
     if cache is None:
-        yield from iter_shard_chunks([Path(shards_dir) / s.name for s in entry.shards])
+        yield from iter_shard_chunks(shard_urls(shards_dir, [entry]))  # sample counts checked against the index
         return
     folder, info = cache
-    decode = CachedSampleDecoder(info["dtype"])
-    for url in cached_urls(folder, info, [entry]):
-        for sample in iter_shard_samples(url):
-            yield decode(sample)
+    yield from decode_chunks(cached_urls(folder, info, [entry]), CachedSampleDecoder(info["dtype"]))
+
+
+def predict_sessions(
+    model: MMVAP, entries: list[IndexEntry], predict: Callable[[IndexEntry], SessionOutput], progress: bool = True
+) -> Iterator[SessionOutput]:
+    """``predict(entry)`` for every session in eval mode, with a progress bar (the model's mode restored after)."""
+    was_training = model.training
+    model.eval()
+    try:
+        for entry in tqdm(entries, desc="sessions", unit="session", disable=not progress):
+            yield predict(entry)
+    finally:
+        model.train(was_training)
 
 
 def predict_sessions_once(
@@ -130,10 +143,7 @@ def predict_sessions_once(
     progress: bool = True,
 ) -> Iterator[SessionOutput]:
     """:func:`predict_session_once` for every indexed session, with a progress bar."""
-    was_training = model.training
-    model.eval()
-    try:
-        for entry in tqdm(entries, desc="sessions", unit="session", disable=not progress):
-            yield predict_session_once(model, session_chunks(shards_dir, entry, cache), context)
-    finally:
-        model.train(was_training)
+    return predict_sessions(
+        model, entries, lambda entry: predict_session_once(model, session_chunks(shards_dir, entry, cache), context),
+        progress,
+    )

@@ -29,7 +29,10 @@ SUMMARY_COLUMNS = ("accuracy", "f1", "balanced_accuracy", "tuned_f1", "balanced_
 
 def write_json(path: Path, data: dict) -> None:
     """Atomic JSON write (NaN written as null)."""
-    atomic_write_bytes(path, (json.dumps(nan_to_none(data), indent=2, sort_keys=False) + "\n").encode())
+    # imported here: the CLI imports this module to build its parser, and vapmodel.runs imports torch
+    from vapmodel.runs import write_json_file
+
+    write_json_file(path, nan_to_none(data))
 
 
 def write_text(path: Path, text: str) -> None:

@@ -23,7 +23,7 @@ from lightning.pytorch.strategies import DDPStrategy
 from vapdata.events import EVENT_TYPES
 from vapdata.index import IndexEntry
 from vapmodel.backbones.base import Backbone
-from vapmodel.cache import run_cache, stream_inputs
+from vapmodel.cache import run_cache, window_inputs
 from vapmodel.config import Config, require_pretrained_weights
 from vapmodel.data import (
     WindowSpec,
@@ -33,7 +33,7 @@ from vapmodel.data import (
     make_loader,
     session_layout,
 )
-from vapmodel.evaluate import collect_samples, metric_report, session_outputs
+from vapmodel.evaluate import metric_report, scored_samples
 from vapmodel.model import MMVAP, build_model, compute_losses, count_parameters
 from vapmodel.runs import (
     DONE_FILE,
@@ -50,12 +50,14 @@ from vapmodel.runs import (
 
 @dataclass
 class RunData:
-    """What one training run reads: the spec, and the train/validation sessions and shards."""
+    """What one training run reads: the spec, the train/validation sessions and shards, and
+    the feature cache (folder, info) once :func:`train` has checked it (None: none)."""
 
     shards_dir: Path
     spec: WindowSpec
     train: list[IndexEntry]
     val: list[IndexEntry]
+    cache: tuple[Path, dict[str, Any]] | None = None
 
     @classmethod
     def from_config(cls, shards_dir: Path, config: Config) -> RunData:
@@ -108,7 +110,7 @@ class VAPModule(L.LightningModule):
 
     def _windows_of(self, entries: list[IndexEntry]) -> dict[str, Any]:
         """Shards or feature cache, window spec and features of these sessions (vapmodel.cache)."""
-        return stream_inputs(self.model, self.config, self.data.shards_dir, entries, self.data.spec)
+        return window_inputs(self.model, self.data.shards_dir, entries, self.data.spec, self.data.cache)
 
     # ----------------------------------------------------------------- steps
     def _losses(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
@@ -137,9 +139,7 @@ class VAPModule(L.LightningModule):
     def event_scores(self) -> dict[str, float]:
         """Per event type on the validation sessions at 0.5: weighted F1 and balanced accuracy
         of every event, and F1 under the balanced protocol (scored as `vapmodel evaluate` does)."""
-        cache = run_cache(self.model, self.config, self.data.val)
-        outputs = session_outputs(self.model, self.config, self.data.shards_dir, self.data.val, cache, progress=False)
-        samples = collect_samples(outputs, self.data.spec.frame_hz, self.config.train.seed, self.config.eval.balance_seed)
+        samples = scored_samples(self.model, self.config, self.data.shards_dir, self.data.val, self.data.cache, progress=False)
         report = metric_report(samples)
         scores = {}
         for name in EVENT_TYPES:
@@ -278,7 +278,7 @@ def train(
     L.seed_everything(config.train.seed, workers=True, verbose=False)
     data = RunData.from_config(shards_dir, config)
     model = build_model(config, backbone)
-    run_cache(model, config, [*data.train, *data.val])  # a feature cache that does not fit stops here
+    data.cache = run_cache(model, config, [*data.train, *data.val])  # a feature cache that does not fit stops here
     ckpt = run_dir / LAST_CHECKPOINT
     if resume and not ckpt.is_file():
         raise RunError(f"{ckpt} not found: nothing to resume in {run_dir}")

@@ -237,7 +237,7 @@ def _luma(frame) -> np.ndarray:
     return rows[:, : frame.width].copy()
 
 
-def _npy_bytes(array: np.ndarray) -> bytes:
+def npy_bytes(array: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
     return buffer.getvalue()
@@ -255,9 +255,9 @@ def encode_sample(chunk: Chunk, codec: FaceCodec = FaceCodec()) -> dict[str, byt
     sample: dict[str, bytes | str] = {
         "__key__": chunk.key,
         "audio.flac": encode_audio(chunk.audio),
-        "boxes.npy": _npy_bytes(chunk.boxes.astype(np.float32)),
-        "mask.npy": _npy_bytes(chunk.mask.astype(np.bool_)),
-        "va.npy": _npy_bytes(chunk.va.astype(np.uint8)),
+        "boxes.npy": npy_bytes(chunk.boxes.astype(np.float32)),
+        "mask.npy": npy_bytes(chunk.mask.astype(np.bool_)),
+        "va.npy": npy_bytes(chunk.va.astype(np.uint8)),
         "va_segments.json": _json_bytes(chunk.va_segments),
         "meta.json": _json_bytes(chunk.meta),
     }
@@ -290,11 +290,11 @@ def decode_sample(sample: dict, audio_dtype: str = "float32") -> Chunk:
         key=key,
         audio=_decoded(sample, "audio.flac", lambda data: decode_audio(data, audio_dtype), where),
         faces=np.stack([_decoded(sample, f"faces_{s}.mp4", decode_faces, where) for s in SPEAKER_KEYS]),
-        mask=_decoded(sample, "mask.npy", _npy_array, where),
-        va=_decoded(sample, "va.npy", _npy_array, where),
+        mask=_decoded(sample, "mask.npy", npy_array, where),
+        va=_decoded(sample, "va.npy", npy_array, where),
         va_segments=_decoded(sample, "va_segments.json", json.loads, where),
         meta=meta,
-        boxes=_decoded(sample, "boxes.npy", _npy_array, where) if version >= 2 else None,
+        boxes=_decoded(sample, "boxes.npy", npy_array, where) if version >= 2 else None,
     )
     try:
         chunk.validate()
@@ -303,7 +303,7 @@ def decode_sample(sample: dict, audio_dtype: str = "float32") -> Chunk:
     return chunk
 
 
-def _npy_array(data: bytes) -> np.ndarray:
+def npy_array(data: bytes) -> np.ndarray:
     return np.load(io.BytesIO(data), allow_pickle=False)
 
 
