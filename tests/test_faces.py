@@ -468,9 +468,10 @@ def test_preset_geometry_remeasured_with_the_face_mesh(grid_dir):
     mesh = tool.face_mesh()
     clips = grid_clips(grid_dir)
     landmarks = {c.name: tool.clip_landmarks(c, mesh) for c in clips}
+    boxes = {(c.name, d): tool.tracked_boxes(c, d, {}) for c in clips for d in {d for _, d in MEASURED}}
     for (preset, detector), expected in MEASURED.items():
-        rows = [r for c in clips for r in tool.preset_geometry(c, landmarks[c.name], detector, {},
-                                                                preset)]
+        rows = [r for c in clips for r in tool.preset_geometry(landmarks[c.name], boxes[c.name, detector],
+                                                                detector, preset)]
         assert len(rows) >= 0.95 * sum(map(len, landmarks.values())), (preset, detector)
         median = np.median(np.array(rows), axis=0)[:4]
         assert median == pytest.approx(expected, abs=0.02), (preset, detector)

@@ -118,6 +118,13 @@ def geometry(points: np.ndarray, crop_box) -> np.ndarray:
 COLUMNS = ("iod", "eye_row", "mouth_row", "chin_row", "mouth_col", "mouth_width")
 
 
+def preset_geometry(landmarks: dict, boxes: dict, detector: str, preset: str) -> list:
+    """Geometry rows of a preset's crops of one clip, cut from its tracked ``boxes`` as the
+    pipeline cuts them (frames with a face and landmarks)."""
+    return [geometry(landmarks[i], preset_crop_box(box, preset, detector))
+            for i, box in boxes.items() if i in landmarks]
+
+
 def parse_options(values: list[str]) -> dict[str, dict]:
     """``detector:key=value`` flags -> {detector: {key: value}}."""
     out: dict[str, dict] = {}
@@ -155,12 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     report: dict = {"clips": [c.name for c in clips], "calibration": {}, "geometry": {}}
     print(f"{len(clips)} clips, {sum(map(len, landmarks.values()))} frames with landmarks")
     # the tracked box does not depend on the crop preset: track once, cut every preset from it
-    tracked = {(c.name, name): {i: box for i, box in tracked_boxes(c, name, options.get(name, {})).items()
-                                if i in landmarks[c.name]}
-               for c in clips for name in detectors}
+    tracked = {(c.name, name): tracked_boxes(c, name, options.get(name, {})) for c in clips for name in detectors}
     for name in detectors:
         pairs = [(oval_box(landmarks[c.name][i], oval), box) for c in clips
-                 for i, box in tracked[c.name, name].items()]
+                 for i, box in tracked[c.name, name].items() if i in landmarks[c.name]]
         report["calibration"][name] = {**calibration(*zip(*pairs, strict=True)), "n": len(pairs)}
         print(f"calibration {name}: {report['calibration'][name]}")
     print(f"{'preset':8} {'detector':10} {'n':>4} " + " ".join(f"{c:>11}" for c in COLUMNS))
@@ -169,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = {("target", "s3fd-like"): target}
     for preset in CROP_PRESETS:
         for name in detectors:
-            rows[preset, name] = [geometry(landmarks[c.name][i], preset_crop_box(box, preset, name))
-                                  for c in clips for i, box in tracked[c.name, name].items()]
+            rows[preset, name] = [row for c in clips for row in preset_geometry(
+                landmarks[c.name], tracked[c.name, name], name, preset)]
     for (preset, name), values in rows.items():
         median = np.median(np.array(values), axis=0)
         report["geometry"][f"{preset}/{name}"] = {
