@@ -21,33 +21,36 @@ from torch import Tensor, nn
 
 from vapdata.annotations.vadtxt import SPEECH, read_vad_txt
 from vapdata.build import BuildConfig, build_corpus, build_session
+from vapdata.build.config import BuildConfigFile
 from vapdata.constants import (
     BUILD_CONFIG_NAME,
     CROP_SIZE,
     NO_FACE_GREY,
     SAMPLE_RATE,
     SAMPLES_PER_FRAME,
-    SHARD_FORMAT_VERSION,
     SPEAKER_KEYS,
 )
+from vapdata.faces.crop import DEFAULT_CROP, crop_description
 from vapdata.index import IndexEntry, write_index
 from vapdata.media.audio import load_audio
 from vapdata.session import Session, Speaker
 from vapdata.shards import (
     Chunk,
     ChunkLayout,
+    FaceCodec,
     SessionShardWriter,
     encode_sample,
     sample_key,
 )
+from vapdata.shards.meta import SampleMeta
 from vapdata.splits import SplitSession, make_splits, write_splits
 from vapdata.synth import synthesize_corpus
 from vapdata.va import segments_to_va
 from vapmodel.backbones.base import Backbone
-from vapmodel.backbones.streaming import StreamState
+from vapmodel.backbones.streaming import StepState, name_state_layers
 from vapmodel.config import load_config
 from vapmodel.model import build_model
-from vapmodel.runs import save_weights, write_run_files
+from vapmodel.runs import RunInfo, save_weights, write_run_files
 
 MS = Fraction(1, 1000)  # presentation-time unit of the test videos
 # Small training settings for tests on write_test_shards (seconds per run on a CPU)
@@ -199,19 +202,51 @@ def boxes_for_mask(mask: np.ndarray) -> np.ndarray:
     return np.where(mask[:, :, None], boxes, np.float32(np.nan)).astype(np.float32)
 
 
-def chunk_of(arrays: dict[str, np.ndarray], span, session: str = "synth/s0", language: str = "en") -> Chunk:
-    lo, hi = span.start_frame, span.end_frame
-    meta = {
-        "format_version": SHARD_FORMAT_VERSION, "session": session, "corpus": session.split("/")[0],
-        "language": language, "chunk_index": span.index, "start_frame": lo, "start_s": span.start_s,
-        "end_s": span.end_s, "n_frames": hi - lo, "frame_hz": 25, "sample_rate": 16000,
+def sample_meta(span, session: str = "synth/s0", language: str | None = "en",
+                layout: ChunkLayout = SMALL_LAYOUT, session_n_frames: int | None = None, **fields) -> SampleMeta:
+    """A complete meta.json record of chunk ``span`` of a test session (``fields`` override)."""
+    session_n_frames = session_n_frames or span.end_frame
+    values = {
+        "session": session, "corpus": session.split("/")[0], "language": language, "roles": ["a", "b"],
+        "frame_hz": 25, "sample_rate": 16000, "session_n_frames": session_n_frames,
+        "n_chunks": len(layout.chunks(session_n_frames)), "layout": layout, "va_source": "test", "detector": {"name": "test"},
+        "crop": crop_description(DEFAULT_CROP, "test"), "face_lookahead": 0, "face_codec": FaceCodec().to_json(),
+        "av_shift_applied": [0.0, 0.0], "tool_version": "test", "chunk_index": span.index,
+        "start_frame": span.start_frame, "n_frames": span.n_frames, "start_s": span.start_s, "end_s": span.end_s,
     }
+    return SampleMeta(**{**values, **fields})
+
+
+def chunk_of(arrays: dict[str, np.ndarray], span, session: str = "synth/s0", language: str = "en",
+             layout: ChunkLayout = SMALL_LAYOUT, face_lookahead: int = 0) -> Chunk:
+    lo, hi = span.start_frame, span.end_frame
+    meta = sample_meta(span, session, language, layout, len(arrays["va"]), face_lookahead=face_lookahead)
     return Chunk(
         key=sample_key(session.replace("/", "-"), span.index),
         audio=arrays["audio"][:, lo * SAMPLES_PER_FRAME : hi * SAMPLES_PER_FRAME], faces=arrays["faces"][:, lo:hi],
         mask=arrays["mask"][lo:hi], va=arrays["va"][lo:hi], va_segments={"a": [], "b": []}, meta=meta,
         boxes=boxes_for_mask(arrays["mask"][lo:hi]),
     )
+
+
+def format1_sample(sample: dict) -> dict:
+    """An encoded format-2 sample as a format-1 build wrote it: no ``boxes.npy``; in meta.json
+    format_version 1, no crop preset or face look-ahead, bare offsets (``av_offsets_s``)."""
+    meta = json.loads(sample["meta.json"])
+    for name in ("crop", "face_lookahead"):
+        meta.pop(name)
+    offsets = meta.pop("av_offsets", None) or [{"offset_s": 0.0}, {"offset_s": 0.0}]
+    meta.update(format_version=1, av_offsets_s=[o["offset_s"] for o in offsets])
+    old = {k: v for k, v in sample.items() if k != "boxes.npy"}
+    old["meta.json"] = json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()
+    return old
+
+
+def format1_index_record(record: dict) -> dict:
+    """An index entry's JSON (format 2) as a format-1 build wrote it (no crop, no look-ahead,
+    bare offsets)."""
+    old = {k: v for k, v in record.items() if k not in ("crop", "face_lookahead", "av_offsets")}
+    return {**old, "format_version": 1, "av_offsets_s": [o["offset_s"] for o in record["av_offsets"]]}
 
 
 def write_test_shards(
@@ -223,7 +258,7 @@ def write_test_shards(
     VA is random; audio is noise that is louder while a speaker speaks and each face's
     brightness follows its VA (plus per-frame jitter), so a model can learn from both.
     """
-    entries = []
+    streams = {}
     for offset, (session, (n_frames, language)) in enumerate(sorted(sessions.items())):
         rng = np.random.default_rng(seed + offset)
         arrays = session_arrays(n_frames, seed + offset)
@@ -231,11 +266,24 @@ def write_test_shards(
         arrays["audio"] = (rng.uniform(-1, 1, loudness.shape) * loudness).astype(np.float32)
         brightness = 60 + 120 * arrays["va"].T + rng.integers(0, 40, arrays["va"].T.shape)
         arrays["faces"] = np.broadcast_to(brightness[..., None, None], (2, n_frames, 112, 112)).astype(np.uint8)
+        streams[session] = (arrays, language)
+    return write_session_shards(shards_dir, streams, layout, face_lookahead)
+
+
+def write_session_shards(
+    shards_dir: Path, sessions: dict[str, tuple[dict[str, np.ndarray], str]], layout: ChunkLayout = SMALL_LAYOUT,
+    face_lookahead: int = 0,
+) -> list[IndexEntry]:
+    """Shards + index of sessions given as {id: (arrays, language)}, the arrays as :func:`session_arrays`
+    makes them (audio (2, 640·F), faces (2, F, 112, 112), va (F, 2), mask (F, 2)); one shard per session."""
+    entries = []
+    for session, (arrays, language) in sessions.items():
+        n_frames = len(arrays["va"])
         slug = session.replace("/", "-")
         writer = SessionShardWriter(shards_dir, slug)
         spans = layout.chunks(n_frames)
         for span in spans:
-            writer.write(encode_sample(chunk_of(arrays, span, session, language)))
+            writer.write(encode_sample(chunk_of(arrays, span, session, language, layout, face_lookahead)))
         shards = writer.commit()
         segments = {
             key: [[s / 25, e / 25] for s, e in runs(arrays["va"][:, c])] for c, key in enumerate("ab")
@@ -244,10 +292,11 @@ def write_test_shards(
             id=session, corpus=session.split("/")[0], language=language, duration_s=n_frames / 25,
             n_frames=n_frames, va_source="test", va_segments=segments,
             shards=[{"name": s.name, "sha256": s.sha256, "bytes": s.bytes, "samples": s.samples} for s in shards],
-            n_samples=len(spans), extra={"crop": "talknet", "face_lookahead": face_lookahead},
+            n_samples=len(spans), chunk_layout=layout, crop=DEFAULT_CROP, face_lookahead=face_lookahead,
         ))
     write_index(shards_dir, entries)
-    (shards_dir / "build_config.json").write_text(json.dumps({"layout": layout.to_json()}))
+    build = BuildConfig(chunk_s=layout.chunk_s, window_s=layout.window_s, stride_s=layout.stride_s)
+    (shards_dir / BUILD_CONFIG_NAME).write_text(json.dumps(BuildConfigFile(build).to_dict()))
     return entries
 
 
@@ -305,10 +354,11 @@ def write_tiny_run(
     torch.manual_seed(seed)
     config = load_config("tiny", list(overrides))
     model = build_model(config)
-    write_run_files(run_dir, config, {"shards": None, "causal": model.causal})
+    write_run_files(run_dir, config, RunInfo(shards=None, causal=model.causal))
     save_weights(model, run_dir / "best.safetensors")
     if build_config is not None:
-        (run_dir / BUILD_CONFIG_NAME).write_text(json.dumps(build_config))
+        record = BuildConfigFile(BuildConfig(**build_config))
+        (run_dir / BUILD_CONFIG_NAME).write_text(json.dumps(record.to_dict()))
     return run_dir
 
 
@@ -365,9 +415,20 @@ def expected_sources(times_ms: list[int], n_out: int, fps: int = 25) -> list[int
 def stream_frame_by_frame(backbone: nn.Module, audio: Tensor, faces: Tensor) -> Tensor:
     """``backbone`` fed one video frame (640 samples and one face) per call in one stream:
     the per-frame outputs concatenated along time, to compare with one whole pass."""
-    state, outputs = StreamState(), []
-    with torch.no_grad(), state.active():
-        for t in range(faces.shape[1]):
-            outputs.append(backbone(audio[:, SAMPLES_PER_FRAME * t : SAMPLES_PER_FRAME * (t + 1)], faces[:, t : t + 1]))
-    return torch.cat(outputs, 1)
+    calls = [(audio[:, SAMPLES_PER_FRAME * t : SAMPLES_PER_FRAME * (t + 1)], faces[:, t : t + 1])
+             for t in range(faces.shape[1])]
+    return torch.cat(stream_calls(backbone, calls), 1)
+
+
+def stream_calls(module: nn.Module, calls: list[tuple]) -> list:
+    """``module(*args, state=...)`` for each ``args`` of ``calls`` in one stream, the explicit
+    state of each call passed to the next (the stream starts empty); the outputs."""
+    name_state_layers(module)
+    state, outputs = {}, []
+    with torch.no_grad():
+        for args in calls:
+            carry = StepState(state)
+            outputs.append(module(*args, state=carry))
+            state = carry.result()
+    return outputs
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import FAST, FakeFace, FakeMedia, make_session
+from helpers import FAST, FakeFace, FakeMedia, FakeVA, make_session
 
 from vapdata.align import (
     MAX_LAG_S,
@@ -65,7 +65,7 @@ def test_offset_is_recovered_from_lagged_mouth_activity(lag):
 def test_a_face_missing_for_the_first_half_still_gives_a_reliable_offset():
     energy = speech_like(1000, seed=4)
     activity = np.roll(energy, 5) + np.random.default_rng(4).normal(0, 0.2, energy.size)
-    activity[:500] = np.nan  # the halves are split by usable frames, not by time
+    activity[:500] = np.nan  # those stretches hold no usable frame and do not count
     estimate = estimate_av_offset(activity, np.log(energy + 1e-3))
     assert estimate.reliable and shift_frames(estimate) == 5 and estimate.frames == 500
 
@@ -125,9 +125,13 @@ def test_a_still_picture_gives_an_unreliable_offset_instead_of_an_error():
 
 
 def test_real_grid_faces_reliable_offsets_are_right(grid_dir, tmp_path):
-    """GRID sessions in sync, with injected lags, and with another set's audio (tools/calibrate_av_offsets.py).
+    """GRID sessions in sync, with injected lags, with another set's audio, and conversations with
+    listening stretches and cross-talk (tools/calibrate_av_offsets.py).
 
-    Every reliable estimate is within 2 frames of the truth; most in-range lags are found.
+    Every reliable estimate is within 2 frames of the truth; at least half of the in-range
+    lags are found (the stretch-agreement rule flags more of the 15-30 s sessions, which hold
+    only two to five stretches: measured 8 and 10 of 15); in conversations the best lag is
+    right for most talkers and some are found reliably.
     """
     out = tmp_path / "offsets.json"
     subprocess.run([sys.executable, str(REPO / "tools" / "calibrate_av_offsets.py"), str(grid_dir),
@@ -137,8 +141,9 @@ def test_real_grid_faces_reliable_offsets_are_right(grid_dir, tmp_path):
         kinds = result[label]["kinds"]
         assert result[label]["reliable_wrong"] == [], label
         found = kinds["sync"]["reliable_right"] + kinds["lag"]["reliable_right"]
-        assert found >= 0.6 * (kinds["sync"]["n"] + kinds["lag"]["n"]), (label, kinds)
+        assert found >= 0.5 * (kinds["sync"]["n"] + kinds["lag"]["n"]), (label, kinds)
         assert kinds["beyond"]["reliable_right"] == kinds["mismatch"]["reliable_right"] == 0
+        assert kinds["dyadic"]["right"] >= 0.75 * kinds["dyadic"]["n"] and kinds["dyadic"]["reliable_right"] >= 1
 
 
 class TalkingMedia(FakeMedia):
@@ -152,6 +157,10 @@ class TalkingMedia(FakeMedia):
         n = int(seconds * 25) + 50
         self.envelopes = [speech_like(n, seed=20), speech_like(n, seed=21)]
         self.mouths = [np.roll(self.envelopes[0], self.LAG), speech_like(n, seed=22)]
+
+    def va(self, duration_s):
+        """Each speaker's VA where its own audio envelope carries speech (the build uses it)."""
+        return FakeVA(tuple(_segments(envelope > 0.2) for envelope in self.envelopes))
 
     def audio_blocks(self, speaker):
         noise = np.random.default_rng(speaker).normal(0, 1, len(self.envelopes[speaker]) * 640)
@@ -171,6 +180,12 @@ class TalkingMedia(FakeMedia):
         return frames
 
 
+def _segments(talking: np.ndarray) -> list[tuple[float, float]]:
+    """(start_s, end_s) of each run of True frames."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], talking.astype(int), [0]])))
+    return [(start / 25, end / 25) for start, end in zip(edges[::2], edges[1::2])]
+
+
 class FaceFrames(list):
     """A face source: the frames, and the statistics the build reports."""
 
@@ -187,10 +202,11 @@ def test_build_stores_offsets_and_shifts_only_reliable_ones(tmp_path):
     assert result.report["av_shift_frames"] == [TalkingMedia.LAG, 0]
     assert any("speaker b: A/V offset not reliable" in w for w in result.report["warnings"])
     entry = result.entry
-    assert entry.extra["av_offsets"] == [a, b]
+    assert entry.av_offsets == [a, b]
     assert {"offset_s", "peak", "frames", "reliable"} <= set(a) and a["frames"] >= 250
     chunk = decode_sample(next(iter_shard_samples(tmp_path / "shards" / entry.shards[0].name)))
-    assert chunk.meta["av_offsets"] == [a, b] and chunk.meta["av_shift_applied"] == [TalkingMedia.LAG / 25, 0.0]
+    # offsets rest on the whole session, so the index and the report hold them, not each chunk
+    assert chunk.meta.av_offsets is None and chunk.meta.av_shift_applied == [TalkingMedia.LAG / 25, 0.0]
 
 
 def test_inspect_prints_reliable_offsets_and_marks_the_others(tmp_path):
@@ -200,3 +216,64 @@ def test_inspect_prints_reliable_offsets_and_marks_the_others(tmp_path):
     assert result.report["av_shift_frames"] == [0, 0]  # found, but not asked to shift
     summary = format_summary([result.entry])
     assert f"A/V offsets a +{TalkingMedia.LAG / 25:.2f} s, b unreliable (best guess" in summary
+
+
+def test_voice_activity_keeps_listening_stretches_out_of_the_estimate():
+    """While listening, an idle face can follow the other talker's cross-talk at another lag;
+    given the talker's VA the estimate uses only the talker's own speech."""
+    rng = np.random.default_rng(5)
+    own, other = speech_like(1500, seed=30), speech_like(1500, seed=31)
+    talking = np.zeros(1500, bool)
+    talking[:500] = True  # the talker speaks for the first 20 s, then listens
+    energy = np.where(talking, own, 0.3 * other)
+    activity = np.where(talking, np.roll(own, 4), np.roll(0.3 * other, -20)) + rng.normal(0, 0.05, 1500)
+    blind = estimate_av_offset(activity, np.log(energy + 1e-3))
+    assert not blind.reliable  # without VA the listening stretches disagree with the speaking ones
+    informed = estimate_av_offset(activity, np.log(energy + 1e-3), speaking=talking)
+    assert informed.reliable, informed.reason
+    assert shift_frames(informed) == 4
+
+
+def test_one_matching_stretch_is_not_enough():
+    """A correlation carried by one 6 s stretch of a 60 s session is flagged, however strong."""
+    rng = np.random.default_rng(6)
+    energy = speech_like(1500, seed=40)
+    activity = rng.normal(0, 1, 1500)
+    activity[600:750] = np.roll(energy, 3)[600:750] * 8
+    estimate = estimate_av_offset(activity, np.log(energy + 1e-3))
+    assert not estimate.reliable and "stretches agree" in estimate.reason
+    assert shift_frames(estimate) == 0
+
+
+def test_a_regular_rhythm_with_two_equal_peaks_is_not_reliable():
+    """Syllables every 11 frames make lags 11 frames apart look alike: no offset is a fact."""
+    rng = np.random.default_rng(7)
+    beat = (np.arange(1500) % 11 < 5).astype(float)
+    energy = beat + rng.normal(0, 0.05, 1500)
+    activity = np.roll(beat, 2) + rng.normal(0, 0.05, 1500)
+    estimate = estimate_av_offset(activity, energy)
+    assert not estimate.reliable and estimate.shift_frames == 0
+
+
+class LateFaceMedia(TalkingMedia):
+    """TalkingMedia whose faces appear only after the first 10 s chunk."""
+
+    def faces(self, speaker, n_frames, shift_s):
+        frames = super().faces(speaker, n_frames, shift_s)
+        for index in range(min(250, len(frames))):
+            frames[index] = FakeFace(frames[index].crop, False, None)
+        return frames
+
+
+@pytest.mark.parametrize("av_shift", [False, True])
+def test_offsets_rest_on_the_whole_session_not_its_first_chunk(tmp_path, av_shift):
+    """No face in the first chunk: the offset is still found from the chunks after it,
+    both while the chunks are written and in the first pass that --av-shift needs."""
+    session = make_session(tmp_path, 9)
+    config = BuildConfig(**{**FAST.__dict__, "chunk_s": 10.0, "av_shift": av_shift})
+    result = build_session(session, tmp_path / "shards", config, LateFaceMedia(40.0), progress=False)
+    a, _ = result.report["av_offsets"]
+    assert a["reliable"], a
+    assert a["offset_s"] == pytest.approx(TalkingMedia.LAG / 25, abs=0.04)
+    assert a["frames"] > 500  # frames after the first chunk counted
+    assert result.report["av_shift_frames"] == ([TalkingMedia.LAG, 0] if av_shift else [0, 0])

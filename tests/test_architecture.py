@@ -152,3 +152,63 @@ def test_dataset_tools_do_not_load_torch() -> None:
     )
     result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]", f"vapdata modules load {result.stdout.strip()}"
+
+
+MODEL_STACK = ("torch", "lightning", "transformers", "peft", "torchmetrics", "safetensors", "onnx",
+               "onnxruntime", "websockets", "webdataset", "pyarrow", "vapmodel")  # fmt: skip
+
+
+def test_vapdata_program_runs_without_the_model_stack(tmp_path: Path) -> None:
+    """The `vapdata` entry point works where only the data side is installed (`pip install -e .`):
+    every command's --help and a build's --print-config run with the model stack unimportable."""
+    from vapdata.cli import COMMANDS
+
+    script = (
+        "import importlib.abc, sys\n"
+        "class Block(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        f"        if name.split('.')[0] in {MODEL_STACK!r}:\n"
+        "            raise ModuleNotFoundError(f'No module named {name!r} (blocked)')\n"
+        "sys.meta_path.insert(0, Block())\n"
+        "from vapdata.cli import main\n"
+        "for command in sys.argv[2:]:\n"
+        "    try:\n"
+        "        main([command, '--help'])\n"
+        "    except SystemExit as stop:\n"
+        "        assert stop.code == 0, (command, stop.code)\n"
+        "sys.exit(main(['build', 'noxi', '--root', sys.argv[1], '--print-config']))\n"
+    )
+    names = [command.name for command in COMMANDS]
+    result = subprocess.run([sys.executable, "-c", script, str(tmp_path), *names], cwd=REPO,
+                            capture_output=True, text=True)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "chunk_s: 60.0" in result.stdout
+
+
+def test_data_side_install_leaves_out_the_model_stack() -> None:
+    """pyproject: the runtime dependencies are vapdata's; the model stack is the `model` extra,
+    which `dev` (the tests' install) includes."""
+    import tomllib
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    names = {dep.split(">")[0].split("=")[0].split("<")[0].strip().lower() for dep in project["dependencies"]}
+    assert not names & set(MODEL_STACK), f"model stack in the data-side install: {names & set(MODEL_STACK)}"
+    extras = project["optional-dependencies"]
+    assert any(dep.startswith("torch") for dep in extras["model"])
+    assert "mmvap[model]" in extras["dev"]
+
+
+def test_every_error_class_belongs_to_the_family() -> None:
+    """Each error class the toolkit defines derives from vapdata.errors.VapError, so that both
+    programs report it as one line with its kind's exit code (2, 3 or 1). Read from the
+    source (class names and their bases' names), so nothing heavy is imported."""
+    bases: dict[str, set[str]] = {}
+    for path in [*module_files().values(), *sorted((REPO / "tools").glob("*.py"))]:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ClassDef) and node.name.endswith("Error"):
+                names = {ast.unparse(base).rpartition(".")[2] for base in node.bases}
+                bases[node.name] = bases.get(node.name, set()) | names
+    family = {"VapError"}
+    while grown := {name for name, parents in bases.items() if parents & family} - family:
+        family |= grown
+    assert not set(bases) - family, f"not derived from vapdata.errors.VapError: {sorted(set(bases) - family)}"

@@ -10,6 +10,7 @@ import types
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import stream_calls
 
 from vapdata.faces.crop import DEFAULT_CROP, mouth_roi
 from vapmodel.backbones.avhubert import (
@@ -20,7 +21,7 @@ from vapmodel.backbones.avhubert import (
     mouth_rois,
 )
 from vapmodel.backbones.checkpoints import CheckpointError, SkippedObject, load_checkpoint
-from vapmodel.backbones.streaming import StreamState, set_context_frames
+from vapmodel.backbones.streaming import set_context_frames
 
 DIMS = AVHubertDims(width=64, layers=2, heads=2, ffn=96, conv_pos=8, conv_pos_groups=4, resnet_channels=4)
 FRAMES = 6
@@ -287,12 +288,9 @@ def test_causal_encoder_streams_frame_by_frame_within_its_context(state):
     encoder.load_state_dict(state)
     set_context_frames(encoder, 4)
     mouths = torch.randn(2, 24, 88, 88, generator=torch.Generator().manual_seed(5))
-    stream, steps = StreamState(), []
+    steps = stream_calls(encoder, [(mouths[:, t : t + 1],) for t in range(24)])
     with torch.no_grad():
         whole = encoder(mouths)
-        with stream.active():
-            for t in range(24):
-                steps.append(encoder(mouths[:, t : t + 1]))
         early_changed = mouths.clone()
         early_changed[:, :4] = 0
         changed = encoder(early_changed)

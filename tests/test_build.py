@@ -12,7 +12,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import ABSENT, FAST, MEDIA, SEGMENTS, FakeMedia, build, fake_crop_box, make_session
+from helpers import (
+    ABSENT,
+    FAST,
+    MEDIA,
+    SEGMENTS,
+    FakeMedia,
+    build,
+    fake_crop_box,
+    format1_index_record,
+    make_session,
+)
 
 from vapdata.build import (
     BuildConfig,
@@ -21,13 +31,16 @@ from vapdata.build import (
     input_fingerprint,
     select_part,
 )
+from vapdata.build.config import read_build_config
 from vapdata.cli import COMMANDS
 from vapdata.cli import main as vapdata_main
 from vapdata.cliutil import build_parser
 from vapdata.commands.build import config_from_args
-from vapdata.constants import NO_FACE_GREY
-from vapdata.index import FORMAT1_FACE_LOOKAHEAD, face_lookahead_of, read_index, read_index_file
-from vapdata.shards import ChunkLayout, iter_shard_chunks, session_shards
+from vapdata.constants import BUILD_CONFIG_NAME, NO_FACE_GREY
+from vapdata.index import face_lookahead_of, read_index, read_index_file
+from vapdata.records import RecordError
+from vapdata.shards import iter_shard_chunks, session_shards
+from vapdata.shards.format1 import FORMAT1_FACE_LOOKAHEAD
 from vapdata.synth import synthesize_corpus
 from vapdata.va import segments_to_va
 
@@ -51,7 +64,7 @@ def test_timeline_is_trimmed_to_the_shortest_stream(fake_build):
     entry = read_index(shards)[0]
     assert outcome.ok and entry.n_frames == 300  # video 12.0 s is the shortest
     chunks = chunks_of(shards, entry.id)
-    assert chunks[-1].meta["start_frame"] + chunks[-1].n_frames == 300
+    assert chunks[-1].meta.start_frame + chunks[-1].n_frames == 300
     for chunk in chunks:
         assert chunk.audio.shape == (2, 640 * chunk.n_frames)
 
@@ -85,14 +98,14 @@ def test_crop_boxes_preset_and_look_ahead_are_recorded(fake_build, tmp_path):
         absent = np.isin(frames, list(ABSENT))
         assert np.isnan(chunk.boxes[absent, 1]).all()
         np.testing.assert_array_equal(chunk.boxes[~absent, 1], expected[~absent])
-        assert chunk.meta["format_version"] == 2 and chunk.meta["face_lookahead"] == 0
-        assert chunk.meta["crop"]["preset"] == "talknet"
+        assert chunk.meta.format_version == 2 and chunk.meta.face_lookahead == 0
+        assert chunk.meta.crop["preset"] == "talknet"
     entry = read_index(shards)[0]
-    assert entry.extra["crop"] == "talknet" and face_lookahead_of(shards) == 0
+    assert entry.crop == "talknet" and face_lookahead_of(shards) == 0
     config = BuildConfig(**{**FAST.__dict__, "crop": "box", "face_lookahead": 18})
     build(sessions[:1], tmp_path / "ahead", config=config)
     assert face_lookahead_of(tmp_path / "ahead") == 18
-    assert chunks_of(tmp_path / "ahead", "fake/001")[0].meta["crop"]["preset"] == "box"
+    assert chunks_of(tmp_path / "ahead", "fake/001")[0].meta.crop["preset"] == "box"
     with pytest.raises(ValueError, match="talknet, box, head"):
         BuildConfig(crop="tight")
 
@@ -113,12 +126,26 @@ def test_format_1_index_counts_as_the_former_look_ahead(fake_build):
     _, shards, _ = fake_build
     path = shards / "index.jsonl"
     records = [json.loads(line) for line in path.read_text().splitlines()]
-    for record in records:  # what a format-1 build wrote
-        record.update(format_version=1)
-        record.pop("face_lookahead")
-        record.pop("crop")
+    records = [format1_index_record(r) for r in records]  # what a format-1 build wrote
     path.write_text("".join(json.dumps(r) + "\n" for r in records))
     assert face_lookahead_of(shards) == FORMAT1_FACE_LOOKAHEAD == 18
+
+
+def test_build_config_json_reads_back_as_the_config_that_built_the_shards(fake_build):
+    _, shards, _ = fake_build
+    path = shards / BUILD_CONFIG_NAME
+    record = read_build_config(shards)
+    assert record.config == FAST and record.format_version == 2
+    assert record.config.fingerprint() == read_index(shards)[0].config_fingerprint
+    data = json.loads(path.read_text())
+    old = {**data, "config": {k: v for k, v in data["config"].items() if k not in ("crop", "face_lookahead")}}
+    old["config"]["format_version"] = 1  # what a format-1 build wrote
+    path.write_text(json.dumps(old))
+    assert (read_build_config(shards).config.crop, read_build_config(shards).config.face_lookahead) == ("head", 18)
+    old["config"]["format_version"] = 2  # the same file claiming the current format: fields missing
+    path.write_text(json.dumps(old))
+    with pytest.raises(RecordError, match=f"{path}: config: missing crop, face_lookahead"):
+        read_build_config(shards)
 
 
 def test_va_frames_and_segments_match_the_source(fake_build):
@@ -127,7 +154,7 @@ def test_va_frames_and_segments_match_the_source(fake_build):
     for chunk in chunks_of(shards, "fake/001"):
         s = chunk.start_frame
         assert (chunk.va == reference[s : s + chunk.n_frames]).all()
-        start, end = chunk.meta["start_s"], chunk.meta["end_s"]
+        start, end = chunk.meta.start_s, chunk.meta.end_s
         for key, track in zip("ab", SEGMENTS):
             overlapping = [list(seg) for seg in track if seg[1] > start and seg[0] < end]
             assert chunk.va_segments[key] == overlapping
@@ -136,12 +163,12 @@ def test_va_frames_and_segments_match_the_source(fake_build):
 def test_every_window_is_recoverable_from_exactly_one_chunk(fake_build):
     _, shards, _ = fake_build
     chunks = chunks_of(shards, "fake/001")
-    layout = ChunkLayout(**chunks[0].meta["layout"])
+    layout = chunks[0].meta.layout
     reference = segments_to_va(SEGMENTS, 12.0, 25)
-    n_frames = chunks[0].meta["session_n_frames"]
+    n_frames = chunks[0].meta.session_n_frames
     seen = []
     for chunk in chunks:
-        span = layout.chunks(n_frames)[chunk.meta["chunk_index"]]
+        span = layout.chunks(n_frames)[chunk.meta.chunk_index]
         for offset in layout.windows_in_chunk(span):
             cut = chunk.va[offset : offset + layout.window_frames]
             start = span.start_frame + offset

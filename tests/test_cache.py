@@ -18,7 +18,7 @@ from vapdata.splits import SplitSession, make_splits, write_splits
 from vapmodel.cache import CacheError, build_cache, check_cache, prepared_model, stream_inputs
 from vapmodel.cli import main
 from vapmodel.config import load_config
-from vapmodel.data import WindowSpec, WindowStream, layout_from_build_config, make_loader
+from vapmodel.data import WindowSpec, WindowStream, make_loader
 from vapmodel.evaluate import evaluate_run
 from vapmodel.train import train
 
@@ -48,7 +48,7 @@ def model_batches(shards: Path, overrides: list[str], lead: bool = True) -> list
     config = load_config("tiny", overrides)
     model = prepared_model(config)
     entries = read_index(shards)
-    inputs = stream_inputs(model, config, shards, entries, WindowSpec.from_config(config.data, layout_from_build_config(shards)))
+    inputs = stream_inputs(model, config, shards, entries, WindowSpec.from_config(config.data))
     if not lead:
         inputs["spec"] = replace(inputs["spec"], lead_frames=0)
     with torch.no_grad():
@@ -172,7 +172,7 @@ def test_persistent_loader_workers_shuffle_each_epoch_as_the_main_process_does(s
     config = load_config("tiny", LORA)
     model = prepared_model(config)
     entries = read_index(shards)
-    inputs = stream_inputs(model, config, shards, entries, WindowSpec.from_config(config.data, layout_from_build_config(shards)))
+    inputs = stream_inputs(model, config, shards, entries, WindowSpec.from_config(config.data))
 
     def epochs(workers: int) -> list[list[tuple[str, float]]]:
         stream = WindowStream(**inputs, batch_size=2, batches_per_rank=3, seed=0, shuffle_size=8)
@@ -181,3 +181,22 @@ def test_persistent_loader_workers_shuffle_each_epoch_as_the_main_process_does(s
 
     in_process, in_worker = epochs(0), epochs(1)
     assert in_process == in_worker and in_process[0] != in_process[1]
+
+
+def test_cache_json_is_read_as_a_typed_record(tmp_path):
+    from vapmodel.cache import CACHE_FORMAT, read_cache_info
+
+    shard = {"name": "s-000000.tar", "sha256": "ab" * 32, "bytes": 10, "samples": 1}
+    record = {"key": {"format": CACHE_FORMAT}, "dtype": "float16",
+              "sessions": {"a/1": {"source_shards": {"x.tar": "cd" * 32}, "cache_shards": [shard], "frames": 9}}}
+    path = tmp_path / "cache.json"
+    path.write_text(json.dumps(record))
+    info = read_cache_info(tmp_path)
+    assert info.sessions["a/1"].cache_shards[0].samples == 1 and info.to_dict() == record
+    del record["sessions"]["a/1"]["frames"]
+    path.write_text(json.dumps(record))
+    with pytest.raises(CacheError, match=f"{path}: sessions.a/1: missing frames"):
+        read_cache_info(tmp_path)
+    path.write_text(json.dumps({**record, "key": {"format": 1}}))  # format 1 listed shard names only
+    with pytest.raises(CacheError, match="a cache of format 1, this toolkit reads format 2"):
+        read_cache_info(tmp_path)

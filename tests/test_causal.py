@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import stream_calls
 from torch import nn
 
 from vapmodel.backbones.causal import (
@@ -19,9 +20,10 @@ from vapmodel.backbones.causal import (
     set_causal,
 )
 from vapmodel.backbones.streaming import (
-    StreamState,
+    StepState,
     attention_mask,
     cached_attention,
+    name_state_layers,
     running_max,
     set_context_frames,
     with_history,
@@ -157,13 +159,9 @@ def test_set_causal_switches_every_block():
 
 def in_chunks(module: nn.Module, x: torch.Tensor, sizes: list[int], dim: int = -1) -> torch.Tensor:
     """``module`` fed ``x`` chunk by chunk along ``dim`` in one stream."""
-    state, outputs, start = StreamState(), [], 0
-    with torch.no_grad(), state.active():
-        for size in sizes:
-            outputs.append(module(x.narrow(dim, start, size)))
-            start += size
-    assert start == x.shape[dim]
-    return torch.cat(outputs, dim)
+    starts = [sum(sizes[:i]) for i in range(len(sizes))]
+    assert sum(sizes) == x.shape[dim]
+    return torch.cat(stream_calls(module, [(x.narrow(dim, start, size),) for start, size in zip(starts, sizes)]), dim)
 
 
 def test_windowed_mean_and_max_see_the_last_window_only():
@@ -210,8 +208,8 @@ def test_causal_convolutions_stream_chunk_by_chunk(conv, shape, dim, sizes):
 
 def test_streamed_strided_convolution_needs_whole_stride_blocks():
     conv = CausalConv1d(1, 1, 4, stride=2, padding=1)
-    with StreamState().active(), pytest.raises(ValueError, match="whole stride blocks of 2"):
-        conv(torch.zeros(1, 1, 3))
+    with pytest.raises(ValueError, match="whole stride blocks of 2"):
+        conv(torch.zeros(1, 1, 3), StepState())
 
 
 def test_attention_mask_bounds_context_and_aligns_queries_to_their_key_frames():
@@ -229,28 +227,89 @@ def test_attention_mask_bounds_context_and_aligns_queries_to_their_key_frames():
 def test_cached_attention_keeps_only_the_context_and_equals_the_full_pass():
     torch.manual_seed(0)
     q, k, v = (torch.randn(1, 2, 30, 8) for _ in range(3))
-    owner = object()
-    offline = cached_attention(owner, q, k, v, context=6)
-    state, outputs = StreamState(), []
-    with state.active():
-        for start, size in ((0, 1), (1, 4), (5, 1), (6, 24)):
-            part = slice(start, start + size)
-            outputs.append(cached_attention(owner, q[:, :, part], k[:, :, part], v[:, :, part], context=6))
+    offline = cached_attention(None, "attn", q, k, v, context=6)
+    state, outputs = {}, []
+    for start, size in ((0, 1), (1, 4), (5, 1), (6, 24)):
+        part = slice(start, start + size)
+        carry = StepState(state)
+        outputs.append(cached_attention(carry, "attn", q[:, :, part], k[:, :, part], v[:, :, part], context=6))
+        state = carry.result()
+        assert state["attn.k"].shape[2] == min(start + size, 5)  # the KV cache: the last context − 1 frames
     torch.testing.assert_close(torch.cat(outputs, 2), offline, atol=1e-6, rtol=0)
 
 
+def test_kv_cache_appends_in_place_and_a_branch_from_the_same_state_gets_its_own_copy():
+    """The KV cache is a view of a buffer with room: the next step writes behind it (no copy
+    of the cache), a second step from the same state (a branch) copies, and neither changes
+    the state passed in or the other branch, across the buffer's refills (context 6, 30 steps)."""
+    torch.manual_seed(0)
+    q, k, v, other = (torch.randn(1, 2, 40, 8) for _ in range(4))
+    branched = torch.cat([k[:, :, :10], other[:, :, 10:]], 2)
+
+    def step(state, start, size, keys):
+        carry = StepState(state)
+        part = slice(start, start + size)
+        return cached_attention(carry, "attn", q[:, :, part], keys[:, :, part], v[:, :, part], context=6), carry.result()
+
+    with torch.inference_mode():
+        _, state = step({}, 0, 10, k)
+        before = {name: value.clone() for name, value in state.items()}
+        first, first_state = step(state, 10, 1, k)
+        second, second_state = step(state, 10, 1, other)
+        assert all(torch.equal(state[name], before[name]) for name in before)
+        assert first_state["attn.k"].untyped_storage().data_ptr() == state["attn.k"].untyped_storage().data_ptr()
+        assert second_state["attn.k"].untyped_storage().data_ptr() != state["attn.k"].untyped_storage().data_ptr()
+        outputs = {"first": [first], "second": [second]}
+        states = {"first": first_state, "second": second_state}
+        for t in range(11, 40):  # the branches in turn, one frame each
+            for name, keys in (("first", k), ("second", branched)):
+                out, states[name] = step(states[name], t, 1, keys)
+                outputs[name].append(out)
+    for name, keys in (("first", k), ("second", branched)):
+        offline = cached_attention(None, "attn", q, keys, v, context=6)[:, :, 10:]
+        torch.testing.assert_close(torch.cat(outputs[name], 2), offline, atol=1e-6, rtol=0)
+        assert states[name]["attn.k"].shape[2] == 5
+
+
 def test_unbounded_layers_refuse_to_stream_and_streams_are_independent():
-    with StreamState().active(), pytest.raises(ValueError, match="no context limit"):
-        with_history(GlobalLayerNorm(2), torch.zeros(1, 2, 1), dim=-1, keep=None)
+    with pytest.raises(ValueError, match="norm has no context limit"):
+        with_history(StepState(), "norm", torch.zeros(1, 2, 1), dim=-1, keep=None)
     conv = CausalConv1d(1, 1, 3, padding=1)
+    name_state_layers(conv)
     x = torch.randn(1, 1, 6)
-    first, second = StreamState(), StreamState()
     with torch.no_grad():
-        with first.active():
-            conv(x[..., :3])
-        with second.active():
-            fresh = conv(x[..., 3:])  # a new stream starts from zeros, not from `first`
-        with first.active():
-            continued = conv(x[..., 3:])
+        first = StepState()
+        conv(x[..., :3], first)
+        fresh = conv(x[..., 3:], StepState())  # a new stream starts from zeros, not from `first`
+        continued = conv(x[..., 3:], StepState(first.result()))
         torch.testing.assert_close(continued, conv(x)[..., 3:])
         torch.testing.assert_close(fresh, conv(x[..., 3:]))
+
+
+def test_a_step_is_a_pure_function_of_inputs_and_state():
+    """No ambient state: the same (inputs, state) give the same outputs and state, the state
+    passed in is left as it was, and a padded tail has its fixed shape from the first step."""
+    torch.manual_seed(0)
+    norm, conv = GlobalLayerNorm(2, causal=True), CausalConv1d(2, 2, 3, padding=1)
+    set_context_frames(norm, 4)
+    layers = nn.ModuleDict({"norm": norm, "conv": conv})
+    name_state_layers(layers)
+    x = torch.randn(1, 2, 9)
+
+    def step(chunk, state):
+        carry = StepState(state)
+        out = norm(conv(chunk, carry), carry)
+        return out, carry.result()
+
+    with torch.no_grad():
+        _, state = step(x[..., :5], {})
+        assert state["conv"].shape == (1, 2, 2)  # kernel − 1 frames
+        assert step(x[..., :1], {})[1]["conv"].shape == (1, 2, 2)  # from the first step on
+        before = {key: value.clone() for key, value in state.items()}
+        first, first_state = step(x[..., 5:], state)
+        second, second_state = step(x[..., 5:], state)
+    assert set(state) == set(before) and all(torch.equal(state[k], before[k]) for k in before)
+    torch.testing.assert_close(first, second, rtol=0, atol=0)
+    assert all(torch.equal(first_state[k], second_state[k]) for k in first_state)
+    with torch.no_grad():
+        torch.testing.assert_close(torch.cat([step(x[..., :5], {})[0], first], -1), norm(conv(x)), atol=1e-6, rtol=0)

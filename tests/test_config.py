@@ -5,7 +5,14 @@ from __future__ import annotations
 import pytest
 import yaml
 
+from vapdata.build import BuildConfig
+from vapdata.cli import COMMANDS
+from vapdata.cli import main as vapdata_main
+from vapdata.cliutil import build_parser
+from vapdata.commands.build import config_from_args
+from vapdata.settings import iter_settings, setting_range
 from vapmodel.backbone_names import BACKBONES
+from vapmodel.cli import main as vapmodel_main
 from vapmodel.config import (
     BACKBONE_CONFIGS,
     Config,
@@ -117,3 +124,62 @@ def test_adapting_a_backbone_without_pretrained_weights_is_refused(tmp_path):
     require_pretrained_weights(load_config("tiny"))
     weights = tmp_path / "pretrain_TalkSet.model"
     require_pretrained_weights(load_config("talknet", [f"backbone.options.checkpoint={weights}"]))
+
+
+# --- one settings system for both programs (vapdata.settings) ----------------------------
+
+# Settings whose values are open by nature: names resolved elsewhere, free text, paths.
+OPEN_SETTINGS = {
+    "backbone.options",  # checked by the backbone's factory
+    "data.corpora", "data.languages", "data.feature_cache",  # selections and a folder
+    "detector", "detector_options",  # a registry plugins extend (BuildConfig.check_detector); the detector
+    "va_scheme", "va_annotator",  # names inside the corpus' annotations
+}
+
+
+@pytest.mark.parametrize("settings", [Config(), BuildConfig()], ids=["train", "build"])
+def test_every_setting_has_a_range(settings) -> None:
+    """Every value is either a switch or declared with its range or choices (setting())."""
+    unchecked = [key for key, f, value in iter_settings(settings)
+                 if not isinstance(value, bool) and key not in OPEN_SETTINGS and setting_range(f) is None]  # fmt: skip
+    assert not unchecked, f"declare a range with setting(): {unchecked}"
+
+
+def test_printed_train_config_reads_back_to_the_same_fingerprint(tmp_path, capsys) -> None:
+    argv = ["train", "--config", "tiny", "--set", "train.lr=3e-3", "--fold", "1", "--print-config"]
+    assert vapmodel_main(argv) == 0
+    printed = tmp_path / "printed.yaml"
+    printed.write_text(capsys.readouterr().out)
+    expected = load_config("tiny", ["train.lr=3e-3", "data.fold=1"])
+    assert load_config(printed).fingerprint() == expected.fingerprint()
+    assert load_config(printed) == expected
+    assert vapmodel_main(["train", "--config", str(printed), "--print-config"]) == 0
+    assert capsys.readouterr().out == printed.read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["printed.yaml"]  # nothing created
+
+
+def test_printed_build_config_reads_back_to_the_same_fingerprint(tmp_path, capsys) -> None:
+    root, out = tmp_path / "corpus", tmp_path / "shards"
+    root.mkdir()
+    flags = ["--crop", "box", "--shard-mb", "64", "--detector-option", "scale=1.1", "--av-shift"]
+    argv = ["build", "noxi", "--root", str(root), "--out", str(out), "--set", "face_crf=18", *flags]
+    assert vapdata_main([*argv, "--print-config"]) == 0
+    printed = tmp_path / "printed.yaml"
+    printed.write_text(capsys.readouterr().out)
+    parser = build_parser("vapdata", "", COMMANDS, ["build"])
+    expected = config_from_args(parser.parse_args(argv))
+    assert (expected.crop, expected.face_crf, expected.shard_bytes, expected.av_shift) == ("box", 18, 64 << 20, True)
+    assert expected.detector_options == {"scale": "1.1"}
+    again = config_from_args(parser.parse_args(["build", "noxi", "--root", str(root), "--config", str(printed)]))
+    assert again.fingerprint() == expected.fingerprint() and again == expected
+    assert not out.exists()
+
+
+def test_build_flags_win_over_set_which_wins_over_the_file(tmp_path) -> None:
+    config = tmp_path / "build.yaml"
+    config.write_text("face_crf: 10\nface_preset: fast\nchunk_s: 30\n")
+    parser = build_parser("vapdata", "", COMMANDS, ["build"])
+    args = parser.parse_args(["build", "noxi", "--root", str(tmp_path), "--config", str(config),
+                              "--set", "face_crf=12", "--set", "chunk_s=20", "--face-crf", "14"])  # fmt: skip
+    built = config_from_args(args)
+    assert (built.face_crf, built.chunk_s, built.face_preset) == (14, 20.0, "fast")

@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import stream_frame_by_frame
+from helpers import stream_calls, stream_frame_by_frame
 
 from vapmodel.backbones.checkpoints import CheckpointError
 from vapmodel.backbones.cpc_resnet import R3D18, CPCContext, CPCResNet, CPCResNetConfig
-from vapmodel.backbones.streaming import StreamState, set_context_frames
+from vapmodel.backbones.streaming import set_context_frames
 from vapmodel.lora import apply_lora, lora_target_names
 
 T = 6  # video frames in the tiny inputs
@@ -216,10 +216,7 @@ def test_causal_context_network_runs_over_the_last_window_only_and_streams():
     with torch.no_grad():
         ours = context(x)
         expected = torch.stack([context.baseNet(x[:, max(0, t - 7) : t + 1])[0][:, -1] for t in range(40)], dim=1)
-        state, steps = StreamState(), []
-        with state.active():
-            for start in range(0, 40, 4):  # one video frame of CPC frames per step
-                steps.append(context(x[:, start : start + 4]))
+        steps = stream_calls(context, [(x[:, start : start + 4],) for start in range(0, 40, 4)])  # a video frame each
         context.causal = False
         official = context(x)
     torch.testing.assert_close(ours, expected, atol=1e-6, rtol=0)

@@ -2,16 +2,26 @@
 
 from __future__ import annotations
 
+import json
 import random
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from helpers import SMALL_LAYOUT, chunk_of, session_arrays, write_test_shards
+from helpers import (
+    SMALL_LAYOUT,
+    chunk_of,
+    format1_index_record,
+    format1_sample,
+    session_arrays,
+    write_test_shards,
+)
 
 from vapdata.constants import SAMPLES_PER_FRAME
-from vapdata.shards import ChunkLayout
+from vapdata.index import read_index
+from vapdata.shards import ChunkLayout, SessionShardWriter, iter_shard_samples
+from vapdata.verify import verify_entry
 from vapmodel.data import (
     WindowSpec,
     WindowStream,
@@ -134,3 +144,22 @@ def test_features_are_computed_in_the_stream(tmp_path: Path) -> None:
     batch = next(iter(WindowStream(urls, SMALL_SPEC, 2, features_fn=energy)))
     assert "audio" not in batch and batch["features"]["energy"].shape == (2, 2)
     assert batch["features"]["brightness"].shape == (2, 2, 50)
+
+
+def test_format_1_shards_give_the_same_windows_and_verify_clean(tmp_path: Path) -> None:
+    (entry,) = write_test_shards(tmp_path / "v2", {"synth/s0": (25 * 14, "en")})
+    writer = SessionShardWriter(tmp_path / "v1", "synth-s0")
+    for sample in iter_shard_samples(tmp_path / "v2" / entry.shards[0].name):
+        writer.write(format1_sample(sample))  # the same chunks as a format-1 build wrote them
+    shards = [{"name": s.name, "sha256": s.sha256, "bytes": s.bytes, "samples": s.samples} for s in writer.commit()]
+    record = {**format1_index_record(entry.to_dict()), "shards": shards}
+    (tmp_path / "v1" / "index.jsonl").write_text(json.dumps(record) + "\n")
+    (old,) = read_index(tmp_path / "v1")
+    assert old.format_version == 1 and old.face_lookahead == 18 and verify_entry(tmp_path / "v1", old) == []
+
+    def windows(folder: str) -> list[tuple]:
+        urls = sorted(str(p) for p in (tmp_path / folder).glob("*.tar"))
+        return [(s, float(t), a.sum().item(), v.sum().item()) for b in WindowStream(urls, SMALL_SPEC, batch_size=4)
+                for s, t, a, v in zip(b["session"], b["start_s"], b["audio"], b["va"])]
+
+    assert windows("v1") == windows("v2") and len(windows("v1")) == count_windows(25 * 14, SMALL_SPEC)

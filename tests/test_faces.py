@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from helpers import expected_sources, write_gray_video
 
+from vapdata.build.config import BuildConfig, BuildConfigFile
 from vapdata.faces import (
     CROP_PRESETS,
     DETECTORS,
@@ -29,7 +30,7 @@ from vapdata.faces import (
     register_detector,
 )
 from vapdata.faces.crop import S3FD_CALIBRATION, crop_square
-from vapdata.media.video import iter_timeline_frames
+from vapdata.media.video import TimelineStream
 
 HEIGHT, WIDTH = 120, 160
 
@@ -375,7 +376,7 @@ def test_grid_truncated_video_keeps_earlier_boxes_and_masks(grid_dir):
 
 def test_live_tracker_gives_the_builds_crops(grid_dir):
     clip = grid_clips(grid_dir)[0]
-    frames = [f.copy() for _, f in iter_timeline_frames(clip)]
+    frames = [f.copy() for _, f in TimelineStream(clip)]
     for index in range(30, 50):
         frames[index][:] = MISSING_VALUE  # the person leaves
     built = list(iter_face_crops(frames))
@@ -398,12 +399,15 @@ def test_live_tracker_gives_the_builds_crops(grid_dir):
 
 
 def test_live_tracker_from_a_build_config():
-    config = {"config": {"detector": "haar", "detector_options": {"min_neighbors": 4},
-                         "crop": "box", "face_lookahead": 18}}
+    config = BuildConfig(detector="haar", detector_options={"min_neighbors": 4}, crop="box", face_lookahead=18)
     live = LiveFaceTracker.from_build_config(config)
     assert live.config["crop"] == "box" and live.config["lookahead"] == 0
     assert live.config["detector"]["min_neighbors"] == 4
-    assert LiveFaceTracker.from_build_config({"detector": "haar"}).config["crop"] == "head"
+    stamp = {"format_version": 1, "tool_version": "0.0"}  # a format-1 build had no crop setting
+    old = {k: v for k, v in BuildConfig().to_dict().items() if k not in ("crop", "face_lookahead")}
+    former = BuildConfigFile.from_dict({"config": {**old, **stamp}, "command": None, "corpus": None, "root": None,
+                                        "manifest": None, "python": None}, "build_config.json")
+    assert LiveFaceTracker.from_build_config(former.config).config["crop"] == "head"
 
 
 def built_stats(frames: list[np.ndarray]) -> FaceStats:
@@ -414,7 +418,7 @@ def built_stats(frames: list[np.ndarray]) -> FaceStats:
 
 def test_grid_face_hidden_is_masked(grid_dir):
     clip = grid_clips(grid_dir)[0]
-    frames = [f.copy() for _, f in iter_timeline_frames(clip)]
+    frames = [f.copy() for _, f in TimelineStream(clip)]
     hide = range(30, 50)  # 20 frames, longer than max_gap
     for index in hide:
         frames[index][:] = MISSING_VALUE  # the person leaves: an empty grey frame
@@ -428,7 +432,7 @@ def test_grid_face_hidden_is_masked(grid_dir):
 
 def test_grid_face_hidden_in_a_30fps_video(grid_dir, tmp_path):
     clip = grid_clips(grid_dir)[1]
-    frames = [f.copy() for _, f in iter_timeline_frames(clip)][:60]  # 60 frames, 2 s at 30 fps
+    frames = [f.copy() for _, f in TimelineStream(clip)][:60]  # 60 frames, 2 s at 30 fps
     hidden_sources = range(20, 44)
     for index in hidden_sources:
         frames[index][:] = MISSING_VALUE

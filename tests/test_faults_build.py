@@ -26,6 +26,7 @@ import pytest
 from helpers import FAST, build, make_session
 
 import vapdata.shards.tario as tario
+from vapdata.build.config import read_build_config
 from vapdata.build.lock import BuildLock, BuildLockedError
 from vapdata.cli import main as vapdata_main
 from vapdata.commands.build import summary_text
@@ -33,13 +34,7 @@ from vapdata.index import ShardInfo, read_index
 from vapdata.shards import ShardFormatError, file_sha256, iter_shard_chunks
 from vapdata.shards.tario import iter_checked_samples
 from vapdata.verify import unfinished_builds
-from vapmodel.data import (
-    WindowSpec,
-    WindowStream,
-    count_windows,
-    layout_from_build_config,
-    session_layout,
-)
+from vapmodel.data import WindowSpec, WindowStream, count_windows
 
 TESTS = Path(__file__).resolve().parent
 
@@ -82,7 +77,7 @@ def shard_digests(out: Path) -> dict[str, str]:
 
 
 def index_without_timing(out: Path) -> list[dict]:
-    return [e.to_json() for e in read_index(out)]
+    return [e.to_dict() for e in read_index(out)]
 
 
 # --- kill -9 ----------------------------------------------------------------------------
@@ -271,7 +266,7 @@ def test_a_deleted_shard_is_refused_naming_it(built, capsys):
 def test_the_window_loader_refuses_a_truncated_shard(built):
     out, entry, shard = built
     shard.write_bytes(shard.read_bytes()[: entry.shards[0].bytes // 2])
-    spec = WindowSpec(25, 50, 50, 0.5, layout_from_build_config(out))
+    spec = WindowSpec(25, 50, 50, 0.5, read_build_config(out).config.layout)
     with pytest.raises(ShardFormatError, match=shard.name):
         list(WindowStream([str(shard)], spec, batch_size=4))
 
@@ -292,16 +287,16 @@ def test_a_partial_rebuild_with_another_layout_keeps_every_window(tmp_path, corp
     other = replace(FAST, chunk_s=10.0)
     assert build(sessions[1:2], out, config=other, force=True).ok  # build_config.json now says 10 s
     entries = {e.id: e for e in read_index(out)}
-    assert entries["fake/001"].extra["chunk_layout"]["chunk_s"] == 8.0
-    assert entries["fake/002"].extra["chunk_layout"]["chunk_s"] == 10.0
-    spec = WindowSpec(25, 50, 50, 0.5, layout_from_build_config(out))
+    assert entries["fake/001"].chunk_layout.chunk_s == 8.0
+    assert entries["fake/002"].chunk_layout.chunk_s == 10.0
+    spec = WindowSpec(25, 50, 50, 0.5, read_build_config(out).config.layout)
     urls = [str(out / s.name) for e in entries.values() for s in e.shards]
     starts: dict[str, list[float]] = {sid: [] for sid in entries}
     for batch in WindowStream(urls, spec, batch_size=8):
         for sid, start in zip(batch["session"], batch["start_s"].tolist()):
             starts[sid].append(start)
     for sid, entry in entries.items():
-        layout = session_layout(entry, spec.layout)
+        layout = entry.chunk_layout
         expected = [layout.window_start_frame(j) / 25 for j in range(layout.n_windows(entry.n_frames))]
         assert sorted(starts[sid]) == pytest.approx(expected), sid
         assert count_windows(entry.n_frames, spec, layout) == len(expected)

@@ -18,6 +18,8 @@ from helpers import OVERRIDES, write_split_shards
 from safetensors.torch import save_file
 from torch import nn
 
+from vapdata.cliutil import error_message
+from vapdata.shards import ShardFormatError
 from vapmodel.backbones import build_backbone
 from vapmodel.backbones.checkpoints import (
     CheckpointError,
@@ -206,3 +208,21 @@ def test_train_with_a_corrupt_backbone_checkpoint_is_a_one_line_error(tmp_path, 
                  "--no-progress", *[f"--set={o}" for o in OVERRIDES], f"--set=backbone.options.checkpoint={bad}"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and str(bad) in err and len(err.splitlines()) == 1
+
+
+class _DamagedShards(torch.utils.data.Dataset):
+    def __len__(self) -> int:
+        return 1
+
+    def __getitem__(self, index: int):
+        raise ShardFormatError("shards/noxi-001-000000.tar: truncated inside member 3")
+
+
+def test_an_error_in_a_loader_worker_is_one_line_naming_the_file():
+    """A worker's error reaches the main process with the worker's traceback in front;
+    the command still prints the original one line."""
+    loader = torch.utils.data.DataLoader(_DamagedShards(), num_workers=1)
+    with pytest.raises(ShardFormatError) as caught:
+        next(iter(loader))
+    assert "Original Traceback" in str(caught.value)
+    assert error_message(caught.value) == "shards/noxi-001-000000.tar: truncated inside member 3"

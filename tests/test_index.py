@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from helpers import format1_index_record
 
 from vapdata.constants import SHARD_FORMAT_VERSION
 from vapdata.index import (
@@ -50,14 +51,35 @@ def test_round_trip_sorted_and_byte_deterministic(tmp_path):
 
 
 def test_unknown_fields_are_kept_and_unknown_version_refused(tmp_path):
-    record = entry("noxi/001").to_json() | {"future_field": 7}
+    record = entry("noxi/001").to_dict() | {"future_field": 7}
     index_path(tmp_path).write_text(json.dumps(record) + "\n")
     (back,) = read_index(tmp_path)
     assert back.extra == {"future_field": 7}
-    assert back.to_json()["future_field"] == 7
+    assert back.to_dict()["future_field"] == 7
     index_path(tmp_path).write_text(json.dumps(record | {"format_version": 99}) + "\n")
     with pytest.raises(SessionIndexError, match="format_version 99"):
         read_index(tmp_path)
+
+
+def test_a_current_entry_without_a_field_is_an_error_naming_the_line(tmp_path):
+    record = entry("noxi/001").to_dict()
+    del record["chunk_layout"]
+    index_path(tmp_path).write_text(json.dumps(entry("noxi/000").to_dict()) + "\n" + json.dumps(record) + "\n")
+    with pytest.raises(SessionIndexError, match=r"index.jsonl:2: missing chunk_layout"):
+        read_index(tmp_path)
+    record["chunk_layout"] = {"chunk_s": 60.0, "window_s": 12.0, "stride_s": 0.7, "frame_hz": 25}
+    index_path(tmp_path).write_text(json.dumps(record) + "\n")
+    with pytest.raises(SessionIndexError, match=r"index.jsonl:1: chunk_layout: .*multiple of stride_s"):
+        read_index(tmp_path)
+
+
+def test_format_1_entries_are_upgraded_in_one_place(tmp_path):
+    current = entry("noxi/001", av_offsets=[{"offset_s": 0.04, "peak": 0.5, "frames": 900, "reliable": True}] * 2)
+    index_path(tmp_path).write_text(json.dumps(format1_index_record(current.to_dict())) + "\n")
+    (old,) = read_index(tmp_path)
+    assert old.format_version == 1 and old.crop == "head" and old.face_lookahead == 18
+    assert [o["offset_s"] for o in old.av_offsets] == [0.04, 0.04] and not old.av_offsets[0]["reliable"]
+    assert old.chunk_layout == current.chunk_layout and old.extra == {}
 
 
 def test_missing_index_says_what_to_run(tmp_path):

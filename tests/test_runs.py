@@ -15,14 +15,17 @@ from vapmodel.model import build_model
 from vapmodel.runs import (
     LAST_CHECKPOINT,
     RunError,
+    RunInfo,
     check_shards,
+    checkpoint_step,
     load_run,
+    read_run_info,
     save_weights,
     select_sessions,
     shards_frame_hz,
     write_run_files,
 )
-from vapmodel.train import RunData, epochs_done
+from vapmodel.train import RunData
 
 SESSIONS = {"synth/s0": (25 * 9, "en"), "synth/s1": (25 * 9, "fr"), "other/s2": (25 * 9, "en")}
 
@@ -48,7 +51,7 @@ def run_dir(tmp_path: Path, shards: Path) -> Path:
     config = load_config("tiny", OVERRIDES)
     model = build_model(config)
     run = tmp_path / "run"
-    write_run_files(run, config, {"shards": str(shards), "causal": model.causal})
+    write_run_files(run, config, RunInfo(shards=str(shards), causal=model.causal))
     for name in ("best", "last"):
         save_weights(model, run / f"{name}.safetensors")
     return run
@@ -63,7 +66,18 @@ def test_weights_round_trip_through_load_run(run_dir: Path) -> None:
     model, config, info = load_run(run_dir)
     again = build_model(config)
     again.load_state_dict(model.state_dict())
-    assert info["causal"] is True and not model.training and "versions" in info
+    assert info.causal is True and not model.training and "torch" in info.versions
+
+
+def test_run_json_is_read_as_a_typed_record(run_dir: Path) -> None:
+    path = run_dir / "run.json"
+    assert read_run_info(run_dir).format_version == 1 and read_run_info(run_dir).shards
+    data = json.loads(path.read_text())
+    path.write_text(json.dumps({k: v for k, v in data.items() if k != "format_version"}))
+    assert read_run_info(run_dir).format_version == 0  # a run from before run.json had a version
+    path.write_text(json.dumps({k: v for k, v in data.items() if k != "causal"}))
+    with pytest.raises(RunError, match=f"{path}: missing causal"):
+        read_run_info(run_dir)
 
 
 def test_a_folder_that_is_not_a_run_is_a_one_line_error(tmp_path: Path) -> None:
@@ -88,7 +102,7 @@ def test_resume_never_runs_code_planted_in_the_checkpoint(run_dir: Path, shards:
     ckpt.parent.mkdir(parents=True)
     torch.save({"loops": PlantedCode(marker)}, ckpt)
     with pytest.raises(RunError, match="last.ckpt is not a Lightning checkpoint"):
-        epochs_done(ckpt)
+        checkpoint_step(ckpt)
     assert main(["train", "--resume", str(run_dir), "--shards", str(shards), "--no-progress"]) == 2
     assert not marker.exists()
     assert "last.ckpt is not a Lightning checkpoint" in capsys.readouterr().err
@@ -133,7 +147,7 @@ def test_causal_models_are_warned_about_face_look_ahead(shards: Path, tmp_path: 
 
 def test_a_run_keeps_a_copy_of_its_shards_build_config(shards: Path, tmp_path: Path) -> None:
     config = load_config("tiny", OVERRIDES)
-    write_run_files(tmp_path / "run", config, {"shards": str(shards)}, shards)
+    write_run_files(tmp_path / "run", config, RunInfo(shards=str(shards), causal=True), shards)
     assert (tmp_path / "run" / "build_config.json").read_bytes() == (shards / "build_config.json").read_bytes()
 
 

@@ -6,29 +6,35 @@ call has a timeout, so a broken server fails a test instead of hanging it.
 
 from __future__ import annotations
 
-import asyncio
 import gc
-import importlib.util
 import json
 import select
 import socket
 import subprocess
 import sys
-import threading
 import time
 import weakref
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
-from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
 import soundfile as sf
 from helpers import write_synth_recording, write_test_shards, write_tiny_run
+from live_server import (
+    TIMEOUT,
+    EchoPredictor,
+    answers,
+    client,
+    frame_bytes,
+    hello_of,
+    replies_until_closed,
+    running_server,
+    send_until_closed,
+    stream_client_main,
+    wait_until,
+)
 from websockets.exceptions import ConnectionClosed, InvalidStatus
-from websockets.sync.client import connect
 
 from vapdata.constants import CROP_SIZE, SAMPLES_PER_FRAME
 from vapmodel.cli import main
@@ -46,109 +52,12 @@ from vapmodel.serve import (
     RateLimiter,
     ServeError,
     ServerLimits,
-    StreamServer,
     check_binding,
     is_loopback,
 )
 from vapmodel.stream import StreamingPredictor
 
-TIMEOUT = 10.0
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_LIMITS = ServerLimits()
 TINY = ["model.context_limit_s=1.0", "data.context_s=2.0", "eval.step_s=0.4"]
-
-
-class EchoPredictor:
-    """A model stand-in: p_now is the frame's mean |audio|; ``delay_s`` makes each step slow."""
-
-    frame_hz = 25
-    context_frames = 10
-
-    def __init__(self, delay_s: float = 0.0) -> None:
-        self.delay_s = delay_s
-        self.frame = 0
-
-    def step(self, audio, faces=None, mask=None):
-        time.sleep(self.delay_s)
-        level = np.abs(audio).mean(axis=1)
-        out = SimpleNamespace(frame=self.frame, p_now=level, p_future=level, va=level,
-                              mask=np.zeros(2, bool) if mask is None else mask)  # fmt: skip
-        self.frame += 1
-        return out
-
-    def reset(self) -> None:
-        self.frame = 0
-
-
-@contextmanager
-def running_server(new_predictor, limits: ServerLimits = DEFAULT_LIMITS, token: str | None = None) -> Iterator[tuple[StreamServer, str]]:
-    """A StreamServer on 127.0.0.1:<free port> in a background thread; yields (server, url)."""
-    server = StreamServer(new_predictor, limits, token, workers=4)
-    started, state = threading.Event(), {}
-
-    async def serve_until_stopped() -> None:
-        state["stop"] = asyncio.Event()
-        async with server.running("127.0.0.1", 0) as ws_server:
-            state["port"] = ws_server.sockets[0].getsockname()[1]
-            started.set()
-            await state["stop"].wait()
-
-    loop = asyncio.new_event_loop()
-    thread = threading.Thread(target=loop.run_until_complete, args=(serve_until_stopped(),), daemon=True)
-    thread.start()
-    assert started.wait(TIMEOUT), "server did not start"
-    try:
-        yield server, f"ws://127.0.0.1:{state['port']}"
-    finally:
-        loop.call_soon_threadsafe(state["stop"].set)
-        thread.join(TIMEOUT)
-        server.close()
-
-
-def client(url: str, **kwargs):
-    return connect(url, open_timeout=TIMEOUT, close_timeout=1, proxy=None, compression=None, **kwargs)
-
-
-def hello_of(connection) -> dict:
-    hello = json.loads(connection.recv(timeout=TIMEOUT))
-    assert hello["type"] == "hello"
-    return hello
-
-
-def frame_bytes(seq: int, level: float = 0.25, **pictures) -> bytes:
-    return encode_frame(seq, FrameInput(np.full((2, SAMPLES_PER_FRAME), level, np.float32), **pictures))
-
-
-def send_until_closed(connection, messages: list[bytes]) -> None:
-    """Send the messages; stop quietly where the server has closed the connection."""
-    try:
-        for message in messages:
-            connection.send(message)
-    except ConnectionClosed:
-        pass
-
-
-def replies_until_closed(connection) -> tuple[list[dict], ConnectionClosed]:
-    """Every message up to the close, and the close itself."""
-    replies = []
-    while True:
-        try:
-            replies.append(json.loads(connection.recv(timeout=TIMEOUT)))
-        except ConnectionClosed as closed:
-            return replies, closed
-
-
-def answers(connection, n: int) -> list[dict]:
-    return [json.loads(connection.recv(timeout=TIMEOUT)) for _ in range(n)]
-
-
-def wait_until(condition, timeout: float = TIMEOUT) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 # --- the wire format ----------------------------------------------------------------------
@@ -201,13 +110,6 @@ def shards(tmp_path_factory: pytest.TempPathFactory) -> Path:
     folder = tmp_path_factory.mktemp("shards")
     write_test_shards(folder, {"synth/s1": (150, "en")})
     return folder
-
-
-def stream_client_main():
-    spec = importlib.util.spec_from_file_location("stream_client", REPO / "tools" / "stream_client.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.main
 
 
 def test_stream_client_receives_what_predict_computes(run_dir: Path, shards: Path, tmp_path: Path) -> None:

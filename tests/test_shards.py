@@ -4,18 +4,20 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import tarfile
 
 import numpy as np
 import pytest
 import webdataset as wds
-from helpers import boxes_for_mask
+from helpers import boxes_for_mask, format1_sample, sample_meta
 
 from vapdata.constants import CROP_SIZE, SHARD_FORMAT_VERSION
 from vapdata.index import IndexEntry, ShardInfo, write_index
 from vapdata.shards import (
     Chunk,
     ChunkLayout,
+    ChunkSpan,
     SessionShardWriter,
     ShardFormatError,
     decode_faces,
@@ -109,8 +111,7 @@ def make_chunk(n: int = 50, key: str = "noxi-001__c00000") -> Chunk:
         mask=mask,
         va=(rng.random((n, 2)) > 0.5).astype(np.uint8),
         va_segments={"a": [[0.1, 1.0]], "b": []},
-        meta={"format_version": SHARD_FORMAT_VERSION, "n_frames": n, "start_frame": 0,
-              "sample_rate": 16000, "frame_hz": 25, "session": "noxi/001"},
+        meta=sample_meta(ChunkSpan(0, 0, n), "noxi/001", layout=ChunkLayout()),
         boxes=boxes_for_mask(mask),
     )
 
@@ -149,6 +150,19 @@ def test_inconsistent_or_unknown_samples_are_refused():
         sample_key("noxi.001", 0)
 
 
+def test_a_meta_json_without_a_field_is_an_error_naming_the_sample():
+    sample = encode_sample(make_chunk())
+    meta = json.loads(sample["meta.json"])
+    del meta["session_n_frames"]
+    sample["meta.json"] = json.dumps(meta).encode()
+    with pytest.raises(ShardFormatError, match="noxi-001__c00000.meta.json: missing session_n_frames"):
+        decode_sample(sample)
+    meta["session_n_frames"] = "50"
+    sample["meta.json"] = json.dumps(meta).encode()
+    with pytest.raises(ShardFormatError, match="session_n_frames must be an integer"):
+        decode_sample(sample)
+
+
 def test_boxes_round_trip_and_must_match_the_mask():
     chunk = make_chunk()
     decoded = decode_sample(encode_sample(chunk))
@@ -169,12 +183,11 @@ def test_boxes_round_trip_and_must_match_the_mask():
 
 def test_format_1_samples_are_still_read():
     chunk = make_chunk()
-    sample = encode_sample(chunk)
-    del sample["boxes.npy"]  # what a format-1 build wrote
-    version = f'"format_version":{SHARD_FORMAT_VERSION}'.encode()
-    sample["meta.json"] = sample["meta.json"].replace(version, b'"format_version":1')
+    sample = format1_sample(encode_sample(chunk))  # what a format-1 build wrote
     old = decode_sample(sample)
-    assert old.boxes is None and old.meta["format_version"] == 1
+    assert old.boxes is None and old.meta.format_version == 1
+    assert old.meta.crop["preset"] == "head" and old.meta.face_lookahead == 18  # vapdata.shards.format1
+    assert old.meta.av_offsets[0]["offset_s"] == 0.0 and not old.meta.av_offsets[0]["reliable"]
     np.testing.assert_array_equal(old.mask, chunk.mask)
     np.testing.assert_array_equal(old.va, chunk.va)
     assert old.faces.shape == chunk.faces.shape

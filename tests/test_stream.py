@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 from concurrent.futures import ThreadPoolExecutor
 
@@ -10,13 +11,14 @@ import pytest
 import torch
 from helpers import FrameConvBackbone
 
+from vapdata.build.config import BuildConfig, BuildConfigFile
 from vapdata.constants import BUILD_CONFIG_NAME, NO_FACE_GREY, SAMPLES_PER_FRAME
 from vapdata.faces import FaceDetector, LiveFaceTracker, register_detector
-from vapmodel.backbones.speed import PrepackedConv2d, prepacking_works
 from vapmodel.config import ModelConfig, load_config
+from vapmodel.frontend import empty_frontend_state, frontend_frames, frontend_step
 from vapmodel.model import MMVAP, build_model
 from vapmodel.objective import p_now_p_future
-from vapmodel.runs import save_weights, write_run_files
+from vapmodel.runs import RunInfo, save_weights, write_run_files
 from vapmodel.stream import StreamingError, StreamingPredictor
 
 SESSION_FRAMES = 1500  # one minute at 25 fps
@@ -151,7 +153,7 @@ def test_lora_model_streams_merged_and_leaves_the_model_unchanged() -> None:
     assert any("lora_" in name for name, _ in model.named_parameters())
 
 
-def test_prepared_model_folds_batchnorms_and_prepacks_convolutions_with_the_same_outputs() -> None:
+def test_prepared_model_folds_batchnorms_with_the_same_outputs() -> None:
     model = tiny_model("talknet")
     gen = torch.Generator().manual_seed(3)
     norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
@@ -165,8 +167,6 @@ def test_prepared_model_folds_batchnorms_and_prepacks_convolutions_with_the_same
     left = [m for m in prepared.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     assert 0 < len(left) < len(norms)  # those after a sum or an activation stay
     assert sum(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()) == len(norms)
-    prepacked = any(isinstance(m, PrepackedConv2d) for m in prepared.modules())
-    assert prepacked == prepacking_works() == torch.backends.mkldnn.is_available()  # the guard passes on this torch
     got = whole_session(prepared, audio, faces, mask)
     for key in expected:
         np.testing.assert_allclose(got[key], expected[key], atol=1e-5, rtol=0)
@@ -186,7 +186,10 @@ class CentreFaceDetector(FaceDetector):
         raise AssertionError("not reached: detect() is overridden")
 
 
-BUILD_CONFIG = {"config": {"detector": "centre", "crop": "talknet"}}
+def centre_build_config() -> BuildConfig:
+    """Build settings with the centre test detector (registered first: settings name known detectors)."""
+    register_detector("centre", CentreFaceDetector)
+    return BuildConfig(detector="centre", crop="talknet")
 
 
 def camera_frames(n: int) -> list[np.ndarray]:
@@ -195,10 +198,10 @@ def camera_frames(n: int) -> list[np.ndarray]:
 
 
 def test_step_frames_tracks_faces_like_the_build_and_takes_no_camera():
-    register_detector("centre", CentreFaceDetector)
-    predictor = StreamingPredictor(tiny_model("talknet"), BUILD_CONFIG)
+    build_config = centre_build_config()
+    predictor = StreamingPredictor(tiny_model("talknet"), build_config)
     reference = predictor.new_stream()
-    trackers = [LiveFaceTracker.from_build_config(BUILD_CONFIG) for _ in range(2)]
+    trackers = [LiveFaceTracker.from_build_config(build_config) for _ in range(2)]
     audio, _, _ = session(4)
     for t, frame in enumerate(camera_frames(4)):
         frame_audio = audio[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME]
@@ -222,14 +225,14 @@ def test_step_frames_needs_the_build_config(tmp_path):
 
 
 def test_from_run_loads_weights_and_the_build_config_beside_the_run(tmp_path):
-    register_detector("centre", CentreFaceDetector)
+    build_config = centre_build_config()
     model = tiny_model("talknet")
     config = load_config("tiny", ["backbone.name=talknet", "model.context_limit_s=2.0"])
-    write_run_files(tmp_path, config, {"shards": str(tmp_path / "absent"), "causal": True})
+    write_run_files(tmp_path, config, RunInfo(shards=str(tmp_path / "absent"), causal=True))
     save_weights(model, tmp_path / "best.safetensors")
-    (tmp_path / BUILD_CONFIG_NAME).write_text(json.dumps(BUILD_CONFIG))
+    (tmp_path / BUILD_CONFIG_NAME).write_text(json.dumps(BuildConfigFile(build_config).to_dict()))
     predictor = StreamingPredictor.from_run(tmp_path)
-    assert predictor.build_config == BUILD_CONFIG
+    assert predictor.build_config == build_config
     audio, faces, _ = session(3)
     direct = StreamingPredictor(model)
     for t in range(3):
@@ -254,3 +257,101 @@ def test_streams_over_one_model_in_threads_keep_their_own_state():
         together = list(pool.map(run, range(3)))
     for expected, got in zip(alone, together):
         np.testing.assert_allclose(got, expected, atol=1e-5)
+
+
+# ---------------------------------------------------------------- explicit state
+
+
+def frames_of(audio, faces, mask, start: int, stop: int):
+    return audio[:, start * SAMPLES_PER_FRAME : stop * SAMPLES_PER_FRAME], faces[:, start:stop], mask[:, start:stop]
+
+
+@pytest.mark.parametrize("name", ["talknet", "whisper_flamingo", "cpc_resnet"])
+def test_frames_one_at_a_time_and_in_chunks_agree_and_the_state_stays_bounded(name: str) -> None:
+    """Context 10 frames; CPC's recurrent window (32 frames) is the longest memory: after
+    it the state's size and shapes stay as they are, over 6 context limits more."""
+    n_frames, filled = 100, 34
+    audio, faces, mask = session(n_frames, seed=8)
+    single = StreamingPredictor(tiny_model(name, "model.context_limit_s=0.4"))
+    chunked = single.new_stream()
+    rows, sizes, shapes = [], [], []
+    for t in range(n_frames):
+        frame_audio, frame_faces, frame_mask = frames_of(audio, faces, mask, t, t + 1)
+        rows.append(single.step(frame_audio, frame_faces[:, 0], frame_mask[:, 0]).p_now)
+        sizes.append(single.state_bytes())
+        shapes.append({key: tuple(value.shape) for key, value in single.state.items()})
+    chunks, t = [], 0
+    for size in (1, 3, 7, 2, 16, 5, 40, 26):
+        chunks.append(chunked.steps(*frames_of(audio, faces, mask, t, t + size)).p_now)
+        t += size
+    assert t == n_frames
+    np.testing.assert_allclose(np.concatenate(chunks), np.stack(rows), atol=1e-5, rtol=0)
+    assert len(set(sizes[filled:])) == 1 and sizes[filled] == chunked.state_bytes()
+    assert all(shape == shapes[filled] for shape in shapes[filled:])
+    assert sizes[0] < sizes[filled]  # the windowed histories grew to their bound first
+
+
+def test_the_step_function_is_pure_and_its_state_plain_tensors() -> None:
+    """``model.step(inputs, state)`` twice from the same state: the same outputs and state,
+    and the state passed in unchanged; no ambient registry holds anything of a stream."""
+    model = StreamingPredictor(tiny_model("talknet")).model
+    audio, faces, _ = session(12, seed=9)
+    with torch.inference_mode():
+        _, state = model.step(audio[None, :, : 8 * SAMPLES_PER_FRAME], faces[None, :, :8], {})
+        before = {key: value.clone() for key, value in state.items()}
+        nxt = audio[None, :, 8 * SAMPLES_PER_FRAME :], faces[None, :, 8:]
+        first, first_state = model.step(*nxt, state)
+        second, second_state = model.step(*nxt, state)
+    assert all(isinstance(value, torch.Tensor) for value in state.values())
+    assert state.keys() == before.keys() and all(torch.equal(state[k], before[k]) for k in before)
+    torch.testing.assert_close(first.vap_logits, second.vap_logits, rtol=0, atol=0)
+    assert first_state.keys() == second_state.keys()
+    assert all(torch.equal(first_state[k], second_state[k]) for k in first_state)
+    # the 3D stem's input tail: the frontend's only entry, with a fixed shape (speakers, 1, 4, 112, 112)
+    (tail,) = (key for key in state if key.startswith("backbone.model.visualFrontend"))
+    assert state[tail].shape == (2, 1, 4, 112, 112)
+    import vapmodel.backbones.streaming as streaming
+
+    assert "ContextVar" not in inspect.getsource(streaming)
+
+
+def test_a_nan_frame_is_repaired_with_one_warning_and_the_next_frames_are_finite() -> None:
+    predictor = StreamingPredictor(tiny_model("talknet", "model.context_limit_s=4.0"))
+    reference = predictor.new_stream()
+    audio, faces, _ = session(20, seed=10)
+    bad = audio.clone()
+    bad[0, 5 * SAMPLES_PER_FRAME + 7] = float("nan")
+    bad[1, 5 * SAMPLES_PER_FRAME + 9 : 5 * SAMPLES_PER_FRAME + 12] = float("inf")
+    silenced = bad.nan_to_num(0.0, 0.0, 0.0)
+    with pytest.warns(RuntimeWarning, match=r"frame 5: 4 non-finite audio sample\(s\) .* replaced by 0") as caught:
+        for t in range(20):
+            got = predictor.step(bad[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME], faces[:, t])
+            expected = reference.step(silenced[:, t * SAMPLES_PER_FRAME : (t + 1) * SAMPLES_PER_FRAME], faces[:, t])
+            assert np.isfinite(got.p_now).all() and np.isfinite(got.va).all()
+            np.testing.assert_allclose(got.p_now, expected.p_now, atol=1e-6)
+        predictor.steps(bad[:, : 10 * SAMPLES_PER_FRAME], faces[:, :10])  # repaired again, not warned again
+    assert len([w for w in caught if issubclass(w.category, RuntimeWarning)]) == 1
+    assert predictor.repaired_samples == 8
+    predictor.reset()
+    assert predictor.repaired_samples == 0 and predictor.state == {}
+
+
+@pytest.mark.parametrize("name", ["talknet", "whisper_flamingo"])
+def test_the_frontend_seam_carries_its_fixed_shape_state_from_block_to_block(name: str) -> None:
+    backbone = StreamingPredictor(tiny_model(name)).model.backbone
+    faces = torch.randint(0, 256, (2, 12, 112, 112), generator=torch.Generator().manual_seed(11)).float()
+    inputs = backbone.frontend_features(faces)
+    zeros = empty_frontend_state(backbone, 2)
+    (tail,) = zeros.values()
+    assert tail.shape[:3] == (2, 1, backbone.frontend_lead_frames) and not tail.any()
+    with torch.no_grad():
+        (whole,) = backbone.frontend(**inputs).values()
+        first, state = frontend_step(backbone, {k: v[:, :5] for k, v in inputs.items()}, zeros)
+        second, _ = frontend_step(backbone, {k: v[:, 5:] for k, v in inputs.items()}, state)
+        blocks = frontend_frames(backbone, inputs, block_frames=4)
+        fresh, _ = frontend_step(backbone, {k: v[:, :5] for k, v in inputs.items()}, {})
+    assert state.keys() == zeros.keys() and state[next(iter(state))].shape == tail.shape
+    joined = torch.cat([*first.values(), *second.values()], 1)
+    torch.testing.assert_close(joined, whole, atol=1e-5, rtol=0)
+    torch.testing.assert_close(next(iter(blocks.values())), whole, atol=1e-5, rtol=0)
+    torch.testing.assert_close(next(iter(fresh.values())), next(iter(first.values())), atol=0, rtol=0)

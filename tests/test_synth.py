@@ -16,7 +16,7 @@ from vapdata.cli import main
 from vapdata.corpora import discover
 from vapdata.events import extract_events, floor_transfer_offsets
 from vapdata.faces.detectors import HaarDetector
-from vapdata.media.video import iter_timeline_frames, probe_video
+from vapdata.media.video import TimelineStream, probe_video
 from vapdata.synth import MANIFEST_FILE, generate_conversation, synthesize_corpus
 from vapdata.synth.face import FaceRenderer, draw_look, face_tracks, write_video
 from vapdata.va import session_va
@@ -131,7 +131,7 @@ def test_default_face_detector_finds_the_face_in_98_percent_of_frames(sessions_a
         for speaker in session.speakers:
             if speaker.video is None:
                 continue
-            frames = iter_timeline_frames(speaker.video, fps=25, gray=True)
+            frames = TimelineStream(speaker.video, fps=25, gray=True)
             hits = [len(detector.detect(f)) > 0 for i, (_, f) in enumerate(frames) if i % 6 == 0]
             assert len(hits) >= 80
             assert np.mean(hits) >= 0.98, f"{speaker.video}: faces in {np.mean(hits):.1%}"
@@ -195,7 +195,7 @@ def test_precursor_is_visible_in_the_decoded_video(tmp_path):
             160,
             120,
         )
-        videos.append(np.stack([f for _, f in iter_timeline_frames(path, fps=fps, gray=True)]))
+        videos.append(np.stack([f for _, f in TimelineStream(path, fps=fps, gray=True)]))
 
     def change(speaker: int, probe_s: float, reference_s: float) -> float:
         a, b = videos[speaker][int(probe_s * fps)], videos[speaker][int(reference_s * fps)]

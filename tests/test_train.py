@@ -5,15 +5,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import pytest
 import torch
 from helpers import OVERRIDES, FrameConvBackbone, write_split_shards
 from safetensors.torch import load_file
 
+from vapdata.shards import session_shards
 from vapmodel.config import load_config
 from vapmodel.data import WindowStream
 from vapmodel.model import build_model, compute_losses
-from vapmodel.runs import load_run, select_sessions, shard_urls
+from vapmodel.runs import load_run, select_sessions
 from vapmodel.train import RunData, linear_schedule, train
 
 SESSIONS = {
@@ -45,7 +47,7 @@ def test_a_small_batch_is_overfitted(shards: Path) -> None:
     torch.manual_seed(0)
     model = build_model(config, FrameConvBackbone()).train()
     data = RunData.from_config(shards, config)
-    stream = WindowStream(shard_urls(shards, data.train), data.spec, 2, model.input_features)
+    stream = WindowStream(session_shards(shards, data.train), data.spec, 2, model.input_features)
     batch = next(iter(stream))
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
     losses = []
@@ -55,7 +57,9 @@ def test_a_small_batch_is_overfitted(shards: Path) -> None:
         loss.backward()
         optimizer.step()
         losses.append(loss.item())
-    assert losses[-1] < 0.2 * losses[0], losses[::10]
+    # the median of the last ten steps: at lr 1e-2 on one batch Adam's loss still spikes now and
+    # then, and whether a spike falls on the very last step depends on float rounding
+    assert float(np.median(losses[-10:])) < 0.2 * losses[0], losses[::10]
 
 
 def test_linear_schedule_warms_up_then_decays_to_zero() -> None:
@@ -92,5 +96,5 @@ def test_run_files_and_resume_give_the_same_state(shards: Path, tmp_path: Path) 
         torch.testing.assert_close(resumed[key], reference[key], rtol=0, atol=1e-6, msg=key)
 
     model, loaded_config, info = load_run(straight, "last", FrameConvBackbone())
-    assert loaded_config == config and info["causal"] is True
+    assert loaded_config == config and info.causal is True
     assert torch.equal(model.state_dict()["vap_head.weight"], reference["vap_head.weight"])

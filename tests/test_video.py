@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from helpers import expected_sources, write_gray_video
 
-from vapdata.media.video import VideoError, gray_array, iter_timeline_frames, probe_video
+from vapdata.media.video import TimelineStream, VideoError, gray_array, probe_video
 
 
 def write_level_video(path: Path, times_ms: list[int], size: tuple[int, int] = (48, 32)) -> Path:
@@ -41,7 +41,7 @@ def test_probe_reads_the_file(tmp_path):
 
 def test_30fps_maps_by_timestamp(tmp_path):
     times = [round(k * 1000 / 30) for k in range(90)]  # 3 s at 30 fps
-    stream = iter_timeline_frames(write_level_video(tmp_path / "v30.mkv", times))
+    stream = TimelineStream(write_level_video(tmp_path / "v30.mkv", times))
     got = levels(stream)
     assert len(got) == 75
     assert got == expected_sources(times, 75)
@@ -51,7 +51,7 @@ def test_30fps_maps_by_timestamp(tmp_path):
 
 def test_12_5fps_shows_every_frame_twice(tmp_path):
     times = [k * 80 for k in range(25)]  # 2 s at 12.5 fps
-    stream = iter_timeline_frames(write_level_video(tmp_path / "v12.mkv", times))
+    stream = TimelineStream(write_level_video(tmp_path / "v12.mkv", times))
     got = levels(stream)
     assert len(got) == 49  # last frame at 1.92 s -> slot 48
     assert got == expected_sources(times, 49)
@@ -63,7 +63,7 @@ def test_12_5fps_shows_every_frame_twice(tmp_path):
 def test_variable_rate_repeats_gaps_and_drops_surplus(tmp_path):
     # a late start, a burst (several frames in one slot) and a long gap
     times = [100, 120, 130, 150, 160, 400, 440, 480]
-    stream = iter_timeline_frames(write_level_video(tmp_path / "vfr.mkv", times), start_s=0)
+    stream = TimelineStream(write_level_video(tmp_path / "vfr.mkv", times), start_s=0)
     got = levels(stream)
     assert len(got) == 13  # last frame at 0.48 s -> slot 12
     assert got == expected_sources(times, 13)
@@ -77,19 +77,19 @@ def test_variable_rate_repeats_gaps_and_drops_surplus(tmp_path):
 def test_timeline_starts_at_the_file_start_unless_told(tmp_path):
     path = write_level_video(tmp_path / "late.mkv", [200, 240, 280])
     assert probe_video(path).start_s == pytest.approx(0.2)
-    assert levels(iter_timeline_frames(path)) == [0, 1, 2]
-    assert levels(iter_timeline_frames(path, start_s=0.0)) == [0] * 6 + [1, 2]
-    assert levels(iter_timeline_frames(path, start_s=0.24)) == [1, 2]
+    assert levels(TimelineStream(path)) == [0, 1, 2]
+    assert levels(TimelineStream(path, start_s=0.0)) == [0] * 6 + [1, 2]
+    assert levels(TimelineStream(path, start_s=0.24)) == [1, 2]
 
 
 def test_n_frames_pads_and_stops(tmp_path):
     times = [round(k * 1000 / 30) for k in range(60)]
     path = write_level_video(tmp_path / "v.mkv", times)
-    padded = iter_timeline_frames(path, n_frames=60)
+    padded = TimelineStream(path, n_frames=60)
     got = levels(padded)
     assert len(got) == 60 and got[50:] == [59] * 10
     assert padded.stats.repeated == 60 - len(set(got))
-    short = iter_timeline_frames(path, n_frames=10)
+    short = TimelineStream(path, n_frames=10)
     got = levels(short)
     assert got == expected_sources(times, 10)
     assert short.stats.decoded < 20  # stopped decoding early
@@ -97,7 +97,7 @@ def test_n_frames_pads_and_stops(tmp_path):
 
 def test_decoding_is_lazy(tmp_path):
     times = [k * 40 for k in range(100)]
-    stream = iter_timeline_frames(write_level_video(tmp_path / "v.mkv", times))
+    stream = TimelineStream(write_level_video(tmp_path / "v.mkv", times))
     iterator = iter(stream)
     index, frame = next(iterator)
     assert index == 0 and int(frame[0, 0]) == 0
@@ -109,7 +109,7 @@ def test_decoding_is_lazy(tmp_path):
 
 def test_rgb_output(tmp_path):
     path = write_level_video(tmp_path / "v.mkv", [0, 40])
-    frames = [frame for _, frame in iter_timeline_frames(path, gray=False)]
+    frames = [frame for _, frame in TimelineStream(path, gray=False)]
     assert frames[0].shape == (32, 48, 3)
 
 
@@ -130,14 +130,14 @@ def test_unreadable_files_raise_video_error(tmp_path):
     junk = tmp_path / "junk.mp4"
     junk.write_bytes(b"not a video" * 100)
     with pytest.raises(VideoError, match="junk.mp4"):
-        list(iter_timeline_frames(junk))
+        list(TimelineStream(junk))
 
 
 def test_grid_clip_decodes_on_the_timeline(grid_dir):
     path = sorted(grid_dir.glob("*.mpg"))[0]
     info = probe_video(path)
     assert (info.width, info.height, round(info.fps)) == (360, 288, 25)
-    stream = iter_timeline_frames(path)
+    stream = TimelineStream(path)
     count = 0
     for index, frame in stream:
         assert frame.shape == (288, 360)

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import stream_calls
 from transformers import WhisperConfig, WhisperFeatureExtractor, WhisperForConditionalGeneration
 from transformers.models.whisper.modeling_whisper import WhisperEncoder as HFWhisperEncoder
 
 from vapmodel.backbones.causal import set_causal
 from vapmodel.backbones.checkpoints import CheckpointError
-from vapmodel.backbones.streaming import StreamState, set_context_frames
+from vapmodel.backbones.streaming import set_context_frames
 from vapmodel.backbones.whisper import (
     WHISPER_SIZES,
     WhisperDims,
@@ -300,12 +301,9 @@ def test_real_sizes_match_transformers_parameter_counts():
 
 def streamed(module, x: torch.Tensor, sizes: list[int], out_dim: int = -1) -> torch.Tensor:
     """``module`` fed ``x`` chunk by chunk along its last axis in one stream."""
-    state, outputs, start = StreamState(), [], 0
-    with torch.no_grad(), state.active():
-        for size in sizes:
-            outputs.append(module(x[..., start : start + size]))
-            start += size
-    return torch.cat(outputs, dim=out_dim)
+    starts = [sum(sizes[:i]) for i in range(len(sizes))]
+    return torch.cat(stream_calls(module, [(x[..., start : start + size],) for start, size in zip(starts, sizes)]),
+                     dim=out_dim)
 
 
 def test_causal_log_mel_floor_follows_the_recent_maximum_and_streams():

@@ -26,13 +26,13 @@ from pathlib import Path
 
 def _decode_only(root: str, queue) -> None:
     from vapdata.corpora import discover
-    from vapdata.media.video import iter_timeline_frames
+    from vapdata.media.video import TimelineStream
 
     (session,) = discover("noxi", root)[:1]
     started = time.perf_counter()
     frames = 0
     for speaker in session.speakers:
-        for _ in iter_timeline_frames(speaker.video, fps=25.0, gray=True):
+        for _ in TimelineStream(speaker.video, fps=25.0, gray=True):
             frames += 1
     queue.put({"seconds": time.perf_counter() - started, "frames": frames, **_peak()})
 

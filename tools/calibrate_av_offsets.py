@@ -1,6 +1,6 @@
 """Measure the audio-video offset rule of ``vapdata.align`` on real faces (GRID clips).
 
-    python tools/calibrate_av_offsets.py ../shared/fixtures/grid
+    python tools/calibrate_av_offsets.py GRID   (a folder of GRID corpus .mpg clips)
     python tools/calibrate_av_offsets.py GRID --sessions 6 --json offsets.json
 
 Each clip is decoded once with the project's readers (audio: PyAV to a WAV as stored, then
@@ -16,6 +16,14 @@ assembled session's audio mixed in at 0.3). The audio is then shifted against th
 - ``far`` (+-30, -40 frames: 1.2-1.6 s, inside the +-2 s search): should be found;
 - ``beyond`` (+70, -80 frames, outside the search) and ``mismatch`` (audio of a session
   of the other set): there is no right answer inside the range; must be unreliable.
+
+``dyadic`` sessions (45-90 s) are conversations between two talkers of the set, each
+with two of its clips: turns of one to three pieces, an idle face while listening (the
+clip's own silent first frames, played back and forth), turns that overlap by up to
+0.4 s, and each microphone picking up the other talker at 0.25 (cross-talk). A clip's
+material is never repeated within 2.4 s of its earlier use in the same alignment, so no
+lag inside the search sees the same syllables twice. For each talker, in sync and at one
+in-range lag, the estimate is given that talker's voice activity, as the build does.
 
 The mouth activity and audio energy are computed on the assembled arrays with the build's
 functions and fed to ``estimate_av_offset``. An estimate is *right* within 2 frames of
@@ -52,6 +60,13 @@ CONDITIONS = ("clean", "noise", "crosstalk")
 IN_RANGE_LAGS = (-12, -10, -8, -6, -4, 4, 6, 8, 10, 12)
 FAR_LAGS = (30, -40)
 BEYOND_LAGS = (70, -80)
+DYADIC_S = (45.0, 90.0)
+TURN_PIECES = (1, 3)
+PIECE_GAP_FRAMES = (3, 12)  # pauses inside a turn
+TURN_GAP_FRAMES = (-10, 20)  # between turns; negative: the turns overlap
+IDLE_FRAMES = 10  # a GRID clip's first frames: the talker's face before speaking
+REPEAT_GUARD_FRAMES = 60  # a clip's alignment to the timeline differs from its earlier uses by more
+DYADIC_CROSSTALK = 0.25
 
 
 @dataclass
@@ -103,11 +118,18 @@ def assemble(clips: list[Clip], rng: np.random.Generator, n_frames: int) -> tupl
     return np.concatenate(crops), np.concatenate(present), np.concatenate(audio)
 
 
-def video_late_by(audio: np.ndarray, lag: int, rng: np.random.Generator) -> np.ndarray:
-    """The audio moved ``lag`` frames earlier, so the video is ``lag`` frames late (negative: early)."""
+def video_late_by(audio: np.ndarray, lag: int, rng: np.random.Generator | None) -> np.ndarray:
+    """The audio moved ``lag`` frames earlier, so the video is ``lag`` frames late (negative: early).
+
+    ``audio`` is samples (padded with microphone noise) or, with ``rng`` None, one value
+    per frame (a VA track, padded with "not talking").
+    """
+    per_frame = SAMPLES_PER_FRAME if rng is not None else 1
     if lag >= 0:
-        return audio[lag * SAMPLES_PER_FRAME :]
-    pad = rng.normal(0, MIC_NOISE, -lag * SAMPLES_PER_FRAME).astype(np.float32)
+        return audio[lag * per_frame :]
+    if rng is None:
+        return np.concatenate([np.zeros(-lag, audio.dtype), audio])
+    pad = rng.normal(0, MIC_NOISE, -lag * per_frame).astype(np.float32)
     return np.concatenate([pad, audio])
 
 
@@ -138,6 +160,75 @@ def cases(clips: list[Clip], others: list[Clip], sessions: int, seed: int) -> li
             out.append(record(kind, condition, truth, estimate))
         mismatch = assemble(others, rng, n_frames)[2]
         out.append(record("mismatch", condition, None, estimate_av_offset(activity, audio_energy(mismatch))))
+    return out + dyadic_cases(clips, max(1, sessions // 3), rng)
+
+
+@dataclass
+class Talker:
+    """One side of an assembled conversation: crops, face flags, own voice and voice activity."""
+
+    crops: np.ndarray
+    present: np.ndarray
+    voice: np.ndarray
+    talking: np.ndarray
+
+
+def idle_talker(clip: Clip, n_frames: int) -> Talker:
+    """A listening talker: the clip's silent first frames back and forth, no voice."""
+    order = np.concatenate([np.arange(IDLE_FRAMES), np.arange(IDLE_FRAMES)[::-1]])
+    frames = np.resize(order, n_frames)
+    return Talker(clip.crops[frames], clip.present[frames], np.zeros(n_frames * SAMPLES_PER_FRAME, np.float32),
+                  np.zeros(n_frames, bool))
+
+
+def conversation(talkers: tuple[list[Clip], list[Clip]], rng: np.random.Generator, n_frames: int) -> list[Talker]:
+    """Two talkers taking turns on a timeline of ``n_frames`` (see the module docstring)."""
+    sides = [idle_talker(clips[0], n_frames) for clips in talkers]
+    alignments: dict[str, list[int]] = {}  # per clip: timeline frame minus clip frame of each use
+    t, speaker = 0, int(rng.integers(2))
+    while t < n_frames:
+        for _ in range(int(rng.integers(TURN_PIECES[0], TURN_PIECES[1] + 1))):
+            clip = talkers[speaker][int(rng.integers(len(talkers[speaker])))]
+            length = min(int(rng.integers(PIECE_FRAMES[0], min(PIECE_FRAMES[1], clip.n_frames) + 1)), n_frames - t)
+            start = int(rng.integers(0, clip.n_frames - length + 1))
+            uses = alignments.setdefault(clip.name, [])
+            if length <= 0 or any(abs(t - start - u) <= REPEAT_GUARD_FRAMES for u in uses):
+                t += PIECE_GAP_FRAMES[0]
+                continue
+            uses.append(t - start)
+            place(sides[speaker], clip, t, start, length)
+            t += length + int(rng.integers(*PIECE_GAP_FRAMES))
+        speaker = 1 - speaker
+        t = max(t + int(rng.integers(*TURN_GAP_FRAMES)), 0)
+    return sides
+
+
+def place(side: Talker, clip: Clip, t: int, start: int, length: int) -> None:
+    """Put ``length`` frames of ``clip`` from ``start`` on ``side``'s timeline at frame ``t``."""
+    side.crops[t : t + length] = clip.crops[start : start + length]
+    side.present[t : t + length] = clip.present[start : start + length]
+    spf = SAMPLES_PER_FRAME
+    side.voice[t * spf : (t + length) * spf] = clip.audio[start * spf : (start + length) * spf]
+    side.talking[t : t + length] = True
+
+
+def dyadic_cases(clips: list[Clip], sessions: int, rng: np.random.Generator) -> list[dict]:
+    """Both talkers of each conversation, in sync and at one in-range lag, given their VA."""
+    out = []
+    for _ in range(sessions):
+        order = rng.permutation(len(clips))
+        half = len(clips) // 2
+        talkers = ([clips[i] for i in order[:half]], [clips[i] for i in order[half:]])
+        sides = conversation(talkers, rng, int(rng.uniform(*DYADIC_S) * FRAME_HZ))
+        for own, other in (sides, sides[::-1]):
+            microphone = own.voice + DYADIC_CROSSTALK * other.voice
+            microphone = microphone + rng.normal(0, MIC_NOISE, len(microphone)).astype(np.float32)
+            activity = mouth_activity(own.crops, own.present)
+            for lag in (0, int(rng.choice(IN_RANGE_LAGS))):
+                audio = video_late_by(microphone, lag, rng)
+                talking = video_late_by(own.talking, lag, None)
+                estimate = estimate_av_offset(activity, audio_energy(audio), speaking=talking)
+                out.append(record("dyadic", "crosstalk", lag, estimate))
     return out
 
 
@@ -152,7 +243,7 @@ def record(kind: str, condition: str, truth: int | None, estimate) -> dict:
 def summary(rows: list[dict]) -> dict:
     """Per kind: estimates, reliable and right, right at all; and the reliable wrong ones."""
     kinds = {}
-    for kind in ("sync", "lag", "far", "beyond", "mismatch"):
+    for kind in ("sync", "lag", "far", "beyond", "mismatch", "dyadic"):
         sub = [r for r in rows if r["kind"] == kind]
         kinds[kind] = {"n": len(sub), "reliable_right": sum(r["reliable"] and r["right"] for r in sub),
                        "right": sum(r["right"] for r in sub)}

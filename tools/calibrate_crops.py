@@ -1,9 +1,10 @@
 """Calibrate and measure the face-crop presets on real faces (GRID) with mediapipe's face mesh.
 
-Run it in an environment with mediapipe 0.10.21 (its wheel bundles the face mesh)::
+Run it in an environment with mediapipe 0.10.21 (its wheel bundles the face mesh), GRID being
+a folder of GRID corpus ``.mpg`` talking-face clips::
 
-    /work/venv-mp/bin/python tools/calibrate_crops.py ../shared/fixtures/grid
-    /work/venv-mp/bin/python tools/calibrate_crops.py GRID --detectors haar,mediapipe,yunet \
+    python tools/calibrate_crops.py GRID
+    python tools/calibrate_crops.py GRID --detectors haar,mediapipe,yunet \
         --detector-option yunet:model_path=face_detection_yunet_2023mar.onnx
 
 1. On every frame, face-mesh landmarks (full frame) give the S3FD-like box: the bounding box
@@ -32,7 +33,7 @@ import numpy as np
 
 from vapdata.faces.crop import CROP_PRESETS, DEFAULT_CROP, preset_crop_box
 from vapdata.faces.pipeline import crop_video_faces
-from vapdata.media.video import iter_timeline_frames
+from vapdata.media.video import TimelineStream
 
 LEFT_IRIS, RIGHT_IRIS = 468, 473
 UPPER_LIP, LOWER_LIP, MOUTH_LEFT, MOUTH_RIGHT, CHIN = 13, 14, 61, 291, 152
@@ -61,7 +62,7 @@ def oval_indices() -> list[int]:
 def clip_landmarks(clip: Path, mesh) -> dict[int, np.ndarray]:
     """(478, 2) landmarks in frame pixels of every timeline frame where the mesh finds a face."""
     out = {}
-    for index, rgb in iter_timeline_frames(clip, gray=False):
+    for index, rgb in TimelineStream(clip, gray=False):
         result = mesh.process(np.ascontiguousarray(rgb))
         if result.multi_face_landmarks:
             points = result.multi_face_landmarks[0].landmark

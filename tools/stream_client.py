@@ -11,6 +11,10 @@ default, one frame every 40 ms; ``--fast`` sends as fast as the server's adverti
 ``max_fps`` allows. At most ``max_pending / 2`` frames are in flight, so a server that
 falls behind slows the client down instead of dropping it. Prints the round-trip and
 server latencies at the end.
+
+Audio samples that are not finite (NaN, inf in a float file) are set to 0 by the file
+reader, with a warning naming the file; the encoder refuses any that reach it, since
+PCM16 cannot carry them.
 """
 
 from __future__ import annotations
@@ -27,11 +31,11 @@ import numpy as np
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
-from vapdata.cliutil import CommandError
+from vapdata.cliutil import configure_logging
+from vapdata.errors import InputError, VapError
 from vapmodel.commands.predict import add_source_arguments, frame_source
 from vapmodel.predict import (
     FrameSource,
-    PredictInputError,
     TableBuilder,
     check_table_path,
     write_table,
@@ -40,7 +44,7 @@ from vapmodel.protocol import encode_frame
 from vapmodel.serve import TOKEN_ENV
 
 
-class StreamClientError(RuntimeError):
+class StreamClientError(InputError, RuntimeError):
     """The server refused the stream or ended it with an error."""
 
 
@@ -63,6 +67,7 @@ class AnswerCollector:
                 if message.get("fatal"):
                     raise StreamClientError(f"server: {message['code']}: {message['message']}")
                 self.errors.append(message["message"])
+                self.sent.pop(message.get("seq"), None)
                 self.builder.add(*([np.nan, np.nan],) * 3, [False, False])  # keep one row per frame
             elif message.get("type") == "frame":
                 self._add(message)
@@ -128,14 +133,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fast", action="store_true", help="as fast as the server allows, not real time")
     parser.add_argument("--picture", choices=("jpg", "png"), default="jpg", help="camera frame encoding")
     args = parser.parse_args(argv)
+    configure_logging("stream_client")  # the readers' warnings (a mixdown, repaired samples)
     try:
         check_table_path(args.out)
         source = frame_source(args)
         collector = asyncio.run(stream_source(args.url, source, args.token or os.environ.get(TOKEN_ENV),
                                               args.fast, f".{args.picture}"))  # fmt: skip
-    except (CommandError, PredictInputError, StreamClientError) as error:
+    except VapError as error:
         print(f"stream_client: error: {error}", file=sys.stderr)
-        return 2
+        return error.exit_code
     except (OSError, ConnectionClosed) as error:
         print(f"stream_client: error: {args.url}: {error}", file=sys.stderr)
         return 2

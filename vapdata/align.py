@@ -29,7 +29,13 @@ HIGHPASS_FRAMES = 7  # both signals minus their 0.28 s running mean: syllables, 
 NULL_SHIFTS = 40  # audio circularly shifted this many times by >= 1 s beyond the lag range
 NULL_MARGIN_S = 1.0
 MIN_SIGNIFICANCE = 3.5  # peak >= null peaks' mean + 3.5 of their standard deviations
-MAX_HALF_DEFICIT = 0.06  # in each half, the correlation at the offset is within 0.06 of that half's best
+STRETCH_FRAMES = 150  # independent 6 s stretches of the session, each estimated on its own
+MIN_STRETCH_FRAMES = 50  # a stretch counts when it holds 2 s of frames with the speaker talking
+MIN_AGREEING_STRETCHES = 3  # stretches whose own best lag is within AGREE_FRAMES of the offset
+AGREE_FRAMES = 2
+PEAK_WIDTH_FRAMES = 4  # lags this close to the best belong to its peak
+MIN_PEAK_MARGIN = 0.03  # the best lag beats every lag outside its peak by this much
+SPEECH_MARGIN_FRAMES = 5  # audio frames within 0.2 s of the speaker's own speech are used
 MOUTH_HEIGHT = 0.5  # the mouth box is half as high as the lips are wide
 
 
@@ -93,12 +99,15 @@ def common_timeline(
 def mouth_activity(
     crops: np.ndarray, present: np.ndarray, preset: str | CropPreset = DEFAULT_CROP
 ) -> np.ndarray:
-    """(F,) how open the mouth looks: mouth-box darkness relative to the crop; NaN without a face.
+    """(F,) how open the mouth looks, in grey levels; NaN without a face.
 
-    An open mouth shows a dark cavity, so the mean of the whole crop minus the mean of a
-    box around the lips rises and falls with speech; subtracting the crop mean removes
-    lighting changes. The box is centred where the crop ``preset`` puts the mouth (measured
-    on GRID, ``vapdata.faces.crop``), as wide as the lips and half as high.
+    The sum of two cues measured in a box around the lips: its darkness relative to the
+    whole crop (an open mouth shows a dark cavity; subtracting the crop mean removes
+    lighting changes) and its contrast, the standard deviation of its pixels (a cavity
+    next to lips and teeth). Darkness alone fails on talkers whose teeth show, where an
+    open mouth brightens the box; contrast rises either way. The box is centred where the
+    crop ``preset`` puts the mouth (measured on GRID, ``vapdata.faces.crop``), as wide as
+    the lips and half as high.
     """
     crops = np.asarray(crops)
     preset = crop_preset(preset)
@@ -107,8 +116,8 @@ def mouth_activity(
     rows = slice(int((preset.mouth_row - half_h) * size_y), int((preset.mouth_row + half_h) * size_y))
     cols = slice(int((preset.mouth_col - half_w) * size_x), int((preset.mouth_col + half_w) * size_x))
     whole = crops.reshape(len(crops), -1).mean(axis=1, dtype=np.float64)
-    mouth = crops[:, rows, cols].reshape(len(crops), -1).mean(axis=1, dtype=np.float64)
-    activity = (whole - mouth).astype(np.float32)
+    mouth = crops[:, rows, cols].reshape(len(crops), -1)
+    activity = (whole - mouth.mean(axis=1, dtype=np.float64) + mouth.std(axis=1, dtype=np.float64)).astype(np.float32)
     activity[~np.asarray(present, bool)] = np.nan
     return activity
 
@@ -158,26 +167,35 @@ def estimate_av_offset(
     frame_hz: int = FRAME_HZ,
     max_lag_s: float = MAX_LAG_S,
     min_frames: int = MIN_OFFSET_FRAMES,
+    *,
+    speaking: np.ndarray | None = None,
 ) -> OffsetEstimate:
     """Lag of mouth activity behind audio energy, and whether it can be trusted.
 
-    Both signals are high-passed (minus their running mean over HIGHPASS_FRAMES) and
-    correlated (Pearson, frames with a face only) at every lag in +-``max_lag_s``; the
-    best lag, refined to sub-frame precision by a parabola, is the offset. It is
+    Both signals are high-passed (minus their running mean over HIGHPASS_FRAMES).
+    ``speaking`` (F,) is the speaker's own voice activity on the audio timeline, when
+    known: only audio frames within SPEECH_MARGIN_FRAMES of it count, so listening
+    stretches (an idle face against the other speaker's cross-talk) do not. The signals
+    are correlated (Pearson, frames with a face only) at every lag in +-``max_lag_s``;
+    the best lag, refined to sub-frame precision by a parabola, is the offset. It is
     ``reliable`` only when all of these hold (thresholds calibrated on real GRID faces,
     see docs/build.md):
 
     - at least ``min_frames`` frames with a face and audio;
     - the best lag is not within EDGE_FRAMES of the searched range (the peak may lie beyond);
+    - the peak is unique: it beats every lag more than PEAK_WIDTH_FRAMES away by
+      MIN_PEAK_MARGIN (a regular speech rhythm gives two near-equal peaks);
     - the peak stands out from chance: it exceeds the mean best correlation of the same
       search with the audio circularly shifted far out of the range (NULL_SHIFTS times)
       by MIN_SIGNIFICANCE of their standard deviations;
-    - both halves of the usable frames agree: in each, the correlation at the offset
-      (+-1 frame) is within MAX_HALF_DEFICIT of that half's own best.
+    - independent stretches agree: the session is cut into STRETCH_FRAMES stretches,
+      each with MIN_STRETCH_FRAMES usable frames is searched on its own, and at least
+      MIN_AGREEING_STRETCHES of them, and more than half, find their best lag within
+      AGREE_FRAMES of the offset.
     """
     n = min(len(activity), len(energy))
     motion = _highpass(np.asarray(activity[:n], np.float64))
-    energy = _highpass(np.asarray(energy[:n], np.float64))
+    energy = _own_speech(_highpass(np.asarray(energy[:n], np.float64)), speaking)
     frames = int((~np.isnan(motion) & ~np.isnan(energy)).sum())
     max_lag = int(round(max_lag_s * frame_hz))
     null_shifts = _null_shifts(n, max_lag, int(round(NULL_MARGIN_S * frame_hz)))
@@ -193,24 +211,59 @@ def estimate_av_offset(
     return OffsetEstimate(offset, peak, frames, not reason, reason)
 
 
+def _own_speech(energy: np.ndarray, speaking: np.ndarray | None) -> np.ndarray:
+    """``energy`` with frames away from the speaker's own speech set to NaN (all kept when unknown)."""
+    if speaking is None:
+        return energy
+    talking = np.zeros(len(energy), bool)
+    given = np.asarray(speaking, bool)[: len(energy)]
+    talking[: len(given)] = given
+    width = 2 * SPEECH_MARGIN_FRAMES + 1
+    near = np.convolve(talking.astype(np.float64), np.ones(width), mode="same") > 0
+    return np.where(near, energy, np.nan)
+
+
 def _doubt(
     motion: np.ndarray, energy: np.ndarray, scores: np.ndarray, best: int, max_lag: int, null_shifts: np.ndarray
 ) -> str:
     """Why the peak at index ``best`` of ``scores`` is not trusted ("" when it is)."""
     if min(best, len(scores) - 1 - best) < EDGE_FRAMES:
         return "best lag at the end of the searched range"
+    outside = np.abs(np.arange(len(scores)) - best) > PEAK_WIDTH_FRAMES
+    if not scores[best] - _highest(scores[outside]) >= MIN_PEAK_MARGIN:
+        return "two lags correlate almost equally well (a regular rhythm?)"
     null = np.array([_highest(_correlation_by_lag(motion, np.roll(energy, s), max_lag)) for s in null_shifts])
     significance = (scores[best] - null.mean()) / max(float(null.std()), 1e-9)
     if not significance >= MIN_SIGNIFICANCE:
         return f"peak not above chance ({significance:.1f} sd of shifted-audio peaks, need {MIN_SIGNIFICANCE:g})"
-    usable = np.flatnonzero(~np.isnan(motion) & ~np.isnan(energy))
-    half = int(usable[len(usable) // 2])  # each half holds half of the usable frames
-    for part in (slice(0, half), slice(half, None)):
-        part_scores = _correlation_by_lag(motion[part], energy[part], max_lag)
-        deficit = _highest(part_scores) - _highest(part_scores[max(best - 1, 0) : best + 2])
-        if not deficit <= MAX_HALF_DEFICIT:
-            return "the two halves of the span disagree"
+    lags = _stretch_best_lags(motion, energy, max_lag)
+    agreeing = int((np.abs(lags - best) <= AGREE_FRAMES).sum())
+    if agreeing < MIN_AGREEING_STRETCHES or 2 * agreeing <= len(lags):
+        return (f"only {agreeing} of {len(lags)} independent stretches agree on the offset "
+                f"(need {MIN_AGREEING_STRETCHES} and more than half)")
     return ""
+
+
+def _stretch_best_lags(motion: np.ndarray, energy: np.ndarray, max_lag: int) -> np.ndarray:
+    """Best lag index of each STRETCH_FRAMES stretch with MIN_STRETCH_FRAMES usable frames.
+
+    A stretch's audio frames are correlated with the mouth at every lag (the mouth may
+    lie outside the stretch); stretches do not share audio frames, so they are
+    independent estimates of the same offset.
+    """
+    usable = ~np.isnan(motion) & ~np.isnan(energy)
+    lags = []
+    for start in range(0, len(energy), STRETCH_FRAMES):
+        end = min(start + STRETCH_FRAMES, len(energy))
+        if usable[start:end].sum() < MIN_STRETCH_FRAMES:
+            continue
+        window = slice(max(start - max_lag, 0), min(end + max_lag, len(energy)))
+        own = np.full(window.stop - window.start, np.nan)
+        own[start - window.start : end - window.start] = energy[start:end]
+        scores = _correlation_by_lag(motion[window], own, max_lag)
+        if not np.isnan(scores).all():
+            lags.append(int(np.nanargmax(scores)))
+    return np.array(lags, int)
 
 
 def _highest(scores: np.ndarray) -> float:
@@ -273,6 +326,36 @@ def _parabolic_peak(scores: np.ndarray, best: int) -> float:
     if not np.isfinite(denominator) or denominator == 0:
         return 0.0
     return float(np.clip(0.5 * (left - right) / denominator, -0.5, 0.5))
+
+
+class OffsetTracks:
+    """Both speakers' mouth activity and audio energy over a whole session, filled span by span.
+
+    A build reads its session one chunk at a time; the offset is estimated once every
+    frame has been seen (:meth:`estimates`), so it rests on the whole session, not on its
+    first chunk. Memory: four floats per frame.
+    """
+
+    def __init__(self, n_frames: int, crop: str | CropPreset = DEFAULT_CROP) -> None:
+        self.crop = crop
+        self.activity = np.full((2, n_frames), np.nan, np.float32)
+        self.energy = np.full((2, n_frames), np.nan, np.float32)
+
+    def add(self, start_frame: int, faces: np.ndarray, present: np.ndarray, audio: np.ndarray) -> None:
+        """Frames from ``start_frame``: crops (2, n, H, W), face flags (n, 2), 16 kHz audio (2, samples)."""
+        n = min(faces.shape[1], self.activity.shape[1] - start_frame)
+        for speaker in (0, 1):
+            span = slice(start_frame, start_frame + n)
+            self.activity[speaker, span] = mouth_activity(faces[speaker, :n], present[:n, speaker], self.crop)
+            self.energy[speaker, span] = audio_energy(audio[speaker])[:n]
+
+    def estimates(self, speaking: np.ndarray | None = None) -> list[OffsetEstimate]:
+        """Each speaker's offset, given its voice activity ``speaking`` (n_frames, 2) when known."""
+        return [
+            estimate_av_offset(self.activity[s], self.energy[s],
+                               speaking=None if speaking is None else speaking[:, s])
+            for s in (0, 1)
+        ]
 
 
 def shift_frames(estimate: OffsetEstimate, frame_hz: int = FRAME_HZ) -> int:

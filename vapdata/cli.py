@@ -16,6 +16,7 @@ COMMANDS = (
     Command("index", "vapdata.commands.index", "Merge the partial indexes of a --part build into one session index."),
     Command("synth", "vapdata.commands.synth", "Generate a synthetic turn-taking corpus in the real NoXi on-disk layout."),
     Command("demo", "vapdata.commands.demo", "Synthesise a small corpus, scan it, build shards and make splits."),
+    Command("export", "vapdata.commands.export", "Write built shards as a corpus for other toolkits (lhotse)."),
 )
 
 DESCRIPTION = (

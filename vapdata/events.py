@@ -3,10 +3,9 @@
 Extraction is deterministic and runs once per session on the full VA (N, 2): shifts,
 holds, long onsets, shift/hold prediction regions, backchannels, backchannel prediction
 regions and the regions that backchannel negatives are drawn from. Random balancing and
-negative sampling are separate, seeded steps. Definitions: ``docs/objective-and-events.md``
-(``../shared/docs/reference.md`` §2); the reference code's output on real NoXi VA
-(``../shared/fixtures/noxi_va``) is the tie-breaker and the tests match it exactly. Numpy
-only: dataset tools (``vapdata inspect``) count events without loading torch.
+negative sampling are separate, seeded steps. Definitions: ``docs/objective-and-events.md``;
+the reference code's output on real NoXi VA (the tests' ``noxi_va`` fixtures) is the
+tie-breaker and the tests match it exactly. Numpy only: dataset tools (``vapdata inspect``) count events without loading torch.
 
 Every region is a ``(start, end_exclusive, speaker)`` tuple of frames; the speaker is the
 next speaker (shift/hold/long/prediction), the backchanneler, or the listener (negatives).
@@ -14,7 +13,7 @@ next speaker (shift/hold/long/prediction), the backchanneler, or the listener (n
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import NamedTuple
 
 import numpy as np
@@ -78,23 +77,10 @@ class EventConfig:
         return EventFrames(**values)
 
 
-class EventFrames(NamedTuple):
-    """:class:`EventConfig` converted to frames."""
-
-    min_context: int
-    metric_time: int
-    metric_pad: int
-    sh_pre_cond: int
-    sh_post_cond: int
-    prediction_region: int
-    long_onset_condition: int
-    long_onset_region: int
-    bc_pre_silence: int
-    bc_post_silence: int
-    bc_max_duration: int
-    bc_negative_pad_left: int
-    bc_negative_pad_right: int
-    min_silence: int
+EventFrames = NamedTuple(  # functional form: its fields are derived from EventConfig's
+    "EventFrames", [(f.name, int) for f in fields(EventConfig)] + [("min_silence", int)]
+)
+EventFrames.__doc__ = """:class:`EventConfig` converted to frames: the same fields, plus ``min_silence``."""
 
 
 class Islands(NamedTuple):

@@ -8,6 +8,7 @@ process never leaves a half-written file that looks complete. Text from Windows 
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -72,10 +73,20 @@ def _temp_file_beside(target: Path) -> tuple[int, str]:
     return fd, tmp
 
 
+@functools.cache
 def _default_file_mode() -> int:
-    """0666 minus the process umask: the mode ``open()`` would give a new file."""
-    umask = os.umask(0)
-    os.umask(umask)
+    """0666 minus the process umask: the mode ``open()`` would give a new file.
+
+    Computed once per process. Linux reports the umask in /proc/self/status; elsewhere it
+    can only be read by setting it, so it is set and restored once, on the first write,
+    not on every write (setting it races with threads creating files at that moment).
+    """
+    try:
+        status = Path("/proc/self/status").read_text()
+        umask = int(next(line.split()[1] for line in status.splitlines() if line.startswith("Umask:")), 8)
+    except (OSError, StopIteration, ValueError, IndexError):
+        umask = os.umask(0)
+        os.umask(umask)
     return 0o666 & ~umask
 
 

@@ -11,24 +11,33 @@ from __future__ import annotations
 import json
 import os
 from collections import defaultdict
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 
 from vapdata.constants import FRAME_HZ, INDEX_NAME, READABLE_SHARD_FORMATS, SHARD_FORMAT_VERSION
+from vapdata.errors import InputError
+from vapdata.faces.crop import DEFAULT_CROP
 from vapdata.fsutil import atomic_write_bytes
+from vapdata.records import Record, RecordError
+from vapdata.shards.format1 import upgrade_index_entry
+from vapdata.shards.layout import ChunkLayout
 
-FORMAT1_FACE_LOOKAHEAD = 18  # format-1 shards: the former offline face pipeline's look-ahead
 PARTIAL_PREFIX = "index.part-"
 
 
-class SessionIndexError(ValueError):
+class SessionIndexError(InputError, ValueError):
     """An index that cannot be read or merged; the message says which file and why."""
 
 
+class MissingIndexError(SessionIndexError, FileNotFoundError):
+    """A shard directory without ``index.jsonl`` (a FileNotFoundError too, for older callers)."""
+
+
 @dataclass
-class ShardInfo:
+class ShardInfo(Record):
     """One tar shard of a session."""
 
     name: str
@@ -38,8 +47,20 @@ class ShardInfo:
 
 
 @dataclass
-class IndexEntry:
-    """One built session, as listed in ``index.jsonl``."""
+class IndexEntry(Record):
+    """One built session, as listed in ``index.jsonl`` (fields: docs/shard-format.md).
+
+    ``chunk_layout`` is the layout this session was built with (a partial rebuild may
+    leave sessions of several layouts in one directory); ``face_lookahead`` the frames of
+    later video its face crops may use. Format-1 entries are upgraded by
+    :mod:`vapdata.shards.format1`; keys written by a newer tool are kept in ``extra``.
+    """
+
+    VERSION_KEY: ClassVar[str] = "format_version"
+    VERSION: ClassVar[int] = SHARD_FORMAT_VERSION
+    READABLE: ClassVar[tuple[int, ...]] = READABLE_SHARD_FORMATS
+    EXTRA: ClassVar[str] = "extra"
+    UPGRADE_HINT: ClassVar[str] = "rebuild the shards or upgrade the tool"
 
     id: str
     corpus: str
@@ -55,47 +76,37 @@ class IndexEntry:
     config_fingerprint: str = ""
     tool_version: str = ""
     format_version: int = SHARD_FORMAT_VERSION
-    extra: dict = field(default_factory=dict)  # fields written by newer tools, kept as is
+    roles: list[str] = field(default_factory=list)  # [role A, role B]
+    av_offsets: list[dict[str, Any]] = field(default_factory=list)  # per speaker, as in meta.json
+    av_shift_frames: list[int] = field(default_factory=lambda: [0, 0])
+    chunk_layout: ChunkLayout = ChunkLayout()
+    crop: str = DEFAULT_CROP  # crop preset name
+    face_lookahead: int = 0  # frames of later video the face crops may use
+    original_name: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)  # fields written by newer tools, kept as is
 
     def __post_init__(self) -> None:
         self.shards = [s if isinstance(s, ShardInfo) else ShardInfo(**s) for s in self.shards]
+        clash = sorted(set(self.extra) & set(self.__dataclass_fields__))
+        if clash:
+            raise ValueError(f"extra holds the entry's own fields {clash}: pass them as fields")
 
     @property
     def hours(self) -> float:
         return self.duration_s / 3600.0
 
-    def to_json(self) -> dict:
-        """The JSON object of this entry (``extra`` keys merged at the top level)."""
-        record = asdict(self)
-        extra = record.pop("extra")
-        return {**record, **{k: v for k, v in extra.items() if k not in record}}
-
     @classmethod
-    def from_json(cls, record: dict) -> IndexEntry:
-        """Entry from a JSON object; refuses a format version this tool does not know."""
-        version = record.get("format_version", SHARD_FORMAT_VERSION)
-        if version not in READABLE_SHARD_FORMATS:
-            raise SessionIndexError(
-                f"session {record.get('id')!r} has index format_version {version}; this tool "
-                f"reads versions {', '.join(map(str, READABLE_SHARD_FORMATS))}: rebuild the shards or "
-                "upgrade the tool"
-            )
-        known = {f.name for f in fields(cls)} - {"extra"}
-        kwargs = {k: v for k, v in record.items() if k in known}
-        extra = {k: v for k, v in record.items() if k not in known}
-        return cls(**kwargs, extra=extra)
+    def upgrade(cls, data: dict[str, Any], version: int, where: str) -> dict[str, Any]:
+        return upgrade_index_entry(data)
 
 
 def face_lookahead_of(shards_dir: str | os.PathLike) -> int:
     """The most video frames after frame t that any session's face crops at t may use.
 
-    0: causal crops (a causal model may train on them); format-1 sessions count as
-    :data:`FORMAT1_FACE_LOOKAHEAD`, the look-ahead of the pipeline that built them.
+    0: causal crops (a causal model may train on them); format-1 sessions count with the
+    look-ahead of the pipeline that built them (:mod:`vapdata.shards.format1`).
     """
-    return max(
-        (int(e.extra.get("face_lookahead", FORMAT1_FACE_LOOKAHEAD)) for e in read_index(shards_dir)),
-        default=0,
-    )
+    return max((e.face_lookahead for e in read_index(shards_dir)), default=0)
 
 
 def index_path(shards_dir: str | os.PathLike) -> Path:
@@ -132,9 +143,9 @@ def read_index_file(path: str | os.PathLike) -> list[IndexEntry]:
         except json.JSONDecodeError as error:
             raise SessionIndexError(f"{path}:{number}: not JSON ({error.msg})") from None
         try:
-            entries.append(IndexEntry.from_json(record))
-        except TypeError as error:
-            raise SessionIndexError(f"{path}:{number}: not an index entry ({error})") from None
+            entries.append(IndexEntry.from_dict(record, f"{path}:{number}"))
+        except RecordError as error:
+            raise SessionIndexError(str(error)) from None
     return entries
 
 
@@ -142,7 +153,7 @@ def read_index(shards_dir: str | os.PathLike) -> list[IndexEntry]:
     """The session index of a shard directory (``<shards_dir>/index.jsonl``)."""
     path = index_path(shards_dir)
     if not path.is_file():
-        raise FileNotFoundError(
+        raise MissingIndexError(
             f"no session index at {path}: run `vapdata build` (or `vapdata index` after a "
             "--part build) first"
         )
@@ -153,7 +164,7 @@ def write_index_file(path: str | os.PathLike, entries: list[IndexEntry]) -> Path
     """Write entries as JSON Lines sorted by id; atomic; one entry per id."""
     _check_unique(entries, str(path))
     lines = [
-        json.dumps(e.to_json(), sort_keys=True, ensure_ascii=False)
+        json.dumps(e.to_dict(), sort_keys=True, ensure_ascii=False)
         for e in sorted(entries, key=lambda e: e.id)
     ]
     atomic_write_bytes(path, "".join(line + "\n" for line in lines).encode("utf-8"))

@@ -23,6 +23,7 @@ import numpy as np
 
 from vapdata import __version__
 from vapdata.constants import SPLITS_NAME
+from vapdata.errors import InputError
 from vapdata.fsutil import atomic_write_bytes
 
 N_GROUPS = 10
@@ -33,7 +34,7 @@ FORMAT_VERSION = 1
 UNKNOWN_LANGUAGE = "unknown"
 
 
-class SplitError(ValueError):
+class SplitError(InputError, ValueError):
     """Splits cannot be made or read; the message says why and what to do."""
 
 

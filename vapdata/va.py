@@ -37,6 +37,7 @@ from vapdata.annotations.nova import (
 )
 from vapdata.annotations.vadtxt import speech_segments
 from vapdata.annotations.validate import AnnotationFormatError, check_span
+from vapdata.errors import InputError
 from vapdata.media.audio import audio_info, iter_audio_blocks
 from vapdata.session import Session, Speaker
 
@@ -50,7 +51,7 @@ VAD_SAMPLE_RATE = 16000
 Segments = list[tuple[float, float]]
 
 
-class VASourceError(ValueError):
+class VASourceError(InputError, ValueError):
     """The requested VA source is not available for a session; the message says why."""
 
 

@@ -14,27 +14,27 @@ from pathlib import Path
 
 from vapdata.constants import BUILD_CONFIG_NAME
 from vapdata.index import IndexEntry
-from vapdata.shards import PARTIAL_SUFFIX, ChunkLayout, ShardFormatError, decode_sample
+from vapdata.shards import PARTIAL_SUFFIX, ShardFormatError, decode_sample
 from vapdata.shards.tario import iter_checked_samples
 
 
 def verify_entry(shards_dir: Path, entry: IndexEntry) -> list[str]:
     """Problems of one session: missing/changed shards, undecodable or inconsistent samples."""
     problems = []
-    layout = ChunkLayout(**entry.extra["chunk_layout"]) if "chunk_layout" in entry.extra else None
+    layout = entry.chunk_layout
     chunk_indices = []
     for shard in entry.shards:
         try:
             for sample in iter_checked_samples(shards_dir / shard.name, shard, sha256=True):
                 chunk = decode_sample(sample)
-                chunk_indices.append(chunk.meta["chunk_index"])
-                if chunk.meta["session"] != entry.id:
-                    problems.append(f"{sample['__key__']}: belongs to {chunk.meta['session']}")
+                chunk_indices.append(chunk.meta.chunk_index)
+                if chunk.meta.session != entry.id:
+                    problems.append(f"{sample['__key__']}: belongs to {chunk.meta.session}")
         except (ShardFormatError, ValueError, OSError) as error:
             problems.append(f"{shard.name}: {error}")
     if not problems and chunk_indices != list(range(entry.n_samples)):
         problems.append(f"chunk indices {chunk_indices[:5]}... are not 0..{entry.n_samples - 1}")
-    if not problems and layout is not None and len(layout.chunks(entry.n_frames)) != entry.n_samples:
+    if not problems and len(layout.chunks(entry.n_frames)) != entry.n_samples:
         problems.append(f"{entry.n_samples} chunks, the layout gives {len(layout.chunks(entry.n_frames))}")
     return problems
 
@@ -80,11 +80,13 @@ def never_built(shards_dir: Path, entries: Iterable[IndexEntry]) -> list[str]:
 
     Empty when the build config does not say which corpus it read or that folder is gone.
     """
-    from vapdata.build.corpus import read_report
+    from vapdata.build.config import read_build_config
     from vapdata.corpora import discover
 
-    config = read_report(shards_dir / BUILD_CONFIG_NAME) or {}
-    corpus, root, manifest = config.get("corpus"), config.get("root"), config.get("manifest")
+    if not (shards_dir / BUILD_CONFIG_NAME).is_file():
+        return []
+    build = read_build_config(shards_dir)
+    corpus, root, manifest = build.corpus, build.root, build.manifest
     if not corpus or not root or not Path(root).is_dir():
         return []
     built = {entry.id for entry in entries}

@@ -14,9 +14,14 @@ training recomputes it for every window, i.e. about 20 times per frame and epoch
 so the cached loader never decodes video. The key holds the backbone name and options,
 the sha256 of every checkpoint file, a sha256 of the frontend weights, the frontend's
 modules and lead-in, the modality (an audio-only run's frontend sees grey faces) and
-the frame rate; each session records the sha256 of its source shards (from the index).
-Training and evaluation with ``data.feature_cache`` refuse a cache whose key or shard
-fingerprints differ, with a message naming the difference: never used silently.
+the frame rate; each session records the sha256 of its source shards (from the index)
+and the name, size, sample count and sha256 of its cache shards. Training and evaluation
+with ``data.feature_cache`` refuse a cache whose key or shard fingerprints differ, with a
+message naming the difference: never used silently. A damaged cache is found as damaged
+shards are (docs/reliability.md, "Damaged feature cache"): an unreadable cache.json or a
+missing or resized cache shard before anything is created, a wrong sample count after
+the shard is read, undecodable bytes by the sample and member; ``vapmodel cache --verify``
+compares every sha256 and computes the damaged sessions again.
 """
 
 from __future__ import annotations
@@ -29,14 +34,31 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
-from vapdata.index import IndexEntry, read_index
-from vapdata.shards import SessionShardWriter, decode_sample, file_sha256, iter_shard_samples
-from vapdata.shards.codecs import ChunkFrames, decode_audio, npy_array, npy_bytes
+from vapdata.index import IndexEntry, ShardInfo, read_index
+from vapdata.records import Record, RecordError
+from vapdata.shards import (
+    SessionShardWriter,
+    ShardFormatError,
+    decode_sample,
+    file_sha256,
+    iter_shard_samples,
+    session_shards,
+)
+from vapdata.shards.codecs import (
+    ChunkFrames,
+    decode_audio,
+    decode_meta,
+    decoded_member,
+    npy_array,
+    npy_bytes,
+)
+from vapdata.shards.meta import SampleMeta
+from vapdata.shards.tario import ShardListing, check_shard_file
 from vapmodel.config import Config, ConfigError
 from vapmodel.data import WindowSpec
 from vapmodel.frontend import (
@@ -48,14 +70,15 @@ from vapmodel.frontend import (
     pop_frontend_frames,
 )
 from vapmodel.model import MMVAP, build_model
-from vapmodel.runs import shard_urls, write_json_file
+from vapmodel.runs import write_json_file
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: cache shards recorded with size, samples and sha256
 CACHE_INFO = "cache.json"
 DTYPES = ("float16", "bfloat16", "float32")
 FEATURE_PREFIX = "frontend_"
 COPIED_MEMBERS = ("audio.flac", "mask.npy", "va.npy", "meta.json")
 MAX_CACHE_SHARD_BYTES = 1 << 30
+CACHE_HINT = "the cache is damaged: `vapmodel cache --verify` (same --shards, --config and --out) computes its damaged sessions again"
 
 
 class CacheError(ConfigError):
@@ -71,7 +94,40 @@ class CachedChunk(ChunkFrames):
     frontend: dict[str, np.ndarray]
     mask: np.ndarray
     va: np.ndarray
-    meta: dict
+    meta: SampleMeta
+
+
+REBUILD_CACHE = "build the cache again with `vapmodel cache --overwrite`"
+
+
+@dataclass
+class CachedSession(Record):
+    """One session of ``cache.json``: its source shards' sha256 (from the index), its cache shards."""
+
+    source_shards: dict[str, str]  # source shard name -> sha256
+    cache_shards: list[ShardInfo]  # name, sha256, bytes, samples of each cache shard
+    frames: int
+
+
+@dataclass
+class CacheInfo(Record):
+    """``cache.json``: what the features depend on (``key``, with its ``format``), their dtype
+    and the cached sessions. A cache of another format is refused (its layout is not this one)."""
+
+    UPGRADE_HINT: ClassVar[str] = REBUILD_CACHE
+
+    key: dict[str, Any]
+    dtype: str
+    sessions: dict[str, CachedSession]
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str) -> CacheInfo:
+        key = data.get("key") if isinstance(data, dict) else None
+        found = key.get("format") if isinstance(key, dict) else None
+        if found != CACHE_FORMAT:
+            raise RecordError(f"{where}: a cache of format {found}, this toolkit reads format {CACHE_FORMAT}: "
+                              f"{REBUILD_CACHE}")  # fmt: skip
+        return super().from_dict(data, where)
 
 
 # --------------------------------------------------------------------------- the key
@@ -127,11 +183,39 @@ def shard_fingerprints(entry: IndexEntry) -> dict[str, str]:
     return {shard.name: shard.sha256 for shard in entry.shards}
 
 
-def read_cache_info(cache_dir: Path) -> dict[str, Any]:
+def read_cache_info(cache_dir: Path) -> CacheInfo:
+    """cache.json of a cache folder; a CacheError naming it when missing, unreadable or not a cache's."""
     path = Path(cache_dir) / CACHE_INFO
     if not path.is_file():
         raise CacheError(f"{cache_dir} is not a feature cache ({CACHE_INFO} missing): build it with `vapmodel cache`")
-    return json.loads(path.read_text())
+    try:
+        info = json.loads(path.read_bytes())
+    except (ValueError, OSError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise CacheError(f"{path} is unreadable ({type(error).__name__}: {error}); {REBUILD_CACHE}") from None
+    try:
+        return CacheInfo.from_dict(info, str(path))
+    except RecordError as error:
+        raise CacheError(str(error)) from None
+
+
+def cache_listing(cache_dir: Path, info: CacheInfo, entries: Iterable[IndexEntry]) -> ShardListing:
+    """The records the loader checks the sessions' cache shards against (sizes, sample counts)."""
+    records = {shard.name: shard for e in entries for shard in info.sessions[e.id].cache_shards}
+    return ShardListing(records, str(Path(cache_dir) / CACHE_INFO), CACHE_HINT)
+
+
+def damaged_shards(
+    cache_dir: Path, info: CacheInfo, session_id: str, sha256: bool = False, hint: str = CACHE_HINT
+) -> list[str]:
+    """Problems of one cached session's shards: missing, another size (and sha256), one line each."""
+    listing = ShardListing({}, str(Path(cache_dir) / CACHE_INFO), hint)
+    problems = []
+    for shard in info.sessions[session_id].cache_shards:
+        try:
+            check_shard_file(Path(cache_dir) / shard.name, shard, sha256, listing)
+        except ShardFormatError as error:
+            problems.append(str(error))
+    return problems
 
 
 def key_differences(found: dict[str, Any], expected: dict[str, Any]) -> list[str]:
@@ -139,32 +223,34 @@ def key_differences(found: dict[str, Any], expected: dict[str, Any]) -> list[str
     return sorted(k for k in set(found) | set(expected) if found.get(k) != expected.get(k))
 
 
-def check_cache(cache_dir: Path, model: MMVAP, config: Config, entries: Iterable[IndexEntry]) -> dict[str, Any]:
+def check_cache(cache_dir: Path, model: MMVAP, config: Config, entries: Iterable[IndexEntry]) -> CacheInfo:
     """The cache's info after checking it fits this model, config and these sessions (else CacheError)."""
     check_cacheable(model)
     info = read_cache_info(cache_dir)
-    differ = key_differences(info.get("key", {}), cache_key(model, config))
+    differ = key_differences(info.key, cache_key(model, config))
     if differ:
         raise CacheError(
             f"{cache_dir} was built for another frontend ({', '.join(differ)} differ): rebuild it with "
             "`vapmodel cache` for this config, or drop data.feature_cache"
         )
-    sessions = info.get("sessions", {})
     for entry in entries:
-        cached = sessions.get(entry.id)
+        cached = info.sessions.get(entry.id)
         if cached is None:
             raise CacheError(f"{cache_dir} has no features of session {entry.id}: run `vapmodel cache` again to add it")
-        if cached["source_shards"] != shard_fingerprints(entry):
+        if cached.source_shards != shard_fingerprints(entry):
             raise CacheError(
                 f"{cache_dir}: the shards of session {entry.id} changed since it was cached (sha256 differs): "
                 "rebuild the cache with `vapmodel cache --overwrite`"
             )
+        damage = damaged_shards(cache_dir, info, entry.id)
+        if damage:
+            raise CacheError(damage[0])
     return info
 
 
-def cached_urls(cache_dir: Path, info: dict[str, Any], entries: Iterable[IndexEntry]) -> list[str]:
+def cached_urls(cache_dir: Path, info: CacheInfo, entries: Iterable[IndexEntry]) -> list[str]:
     """Cache shard paths of the sessions, in session order."""
-    return [str(Path(cache_dir) / name) for e in entries for name in info["sessions"][e.id]["cache_shards"]]
+    return [str(Path(cache_dir) / shard.name) for e in entries for shard in info.sessions[e.id].cache_shards]
 
 
 # --------------------------------------------------------------------------- samples
@@ -200,17 +286,25 @@ class CachedSampleDecoder:
         self.dtype = dtype
 
     def __call__(self, sample: dict) -> CachedChunk:
+        where = f"{sample.get('__url__', 'cache')}: {sample['__key__']}"
+        missing = [m for m in COPIED_MEMBERS if m not in sample]
+        if missing:
+            raise ShardFormatError(f"{where}: missing members {missing}; {CACHE_HINT}")
+
+        def member(name: str, decode: Any) -> Any:  # undecodable bytes: named by shard, sample and member
+            return decoded_member(sample, name, decode, where, CACHE_HINT)
+
         features = {
-            name[len(FEATURE_PREFIX) : -len(".npy")]: from_storage(npy_array(data), self.dtype)
-            for name, data in sample.items() if name.startswith(FEATURE_PREFIX)
+            name[len(FEATURE_PREFIX) : -len(".npy")]: from_storage(member(name, npy_array), self.dtype)
+            for name in sample if name.startswith(FEATURE_PREFIX)
         }  # fmt: skip
         return CachedChunk(
             key=str(sample["__key__"]),
-            audio=decode_audio(sample["audio.flac"]),
+            audio=member("audio.flac", decode_audio),
             frontend=features,
-            mask=npy_array(sample["mask.npy"]),
-            va=npy_array(sample["va.npy"]),
-            meta=json.loads(sample["meta.json"]),
+            mask=member("mask.npy", npy_array),
+            va=member("va.npy", npy_array),
+            meta=decode_meta(sample["meta.json"], where, CACHE_HINT),
         )
 
 
@@ -223,7 +317,7 @@ def chunk_frontend(model: MMVAP, chunk: Any) -> dict[str, torch.Tensor]:
 # --------------------------------------------------------------------------- building
 
 
-def cache_session(model: MMVAP, shards_dir: Path, entry: IndexEntry, out: Path, dtype: str) -> dict[str, Any]:
+def cache_session(model: MMVAP, shards_dir: Path, entry: IndexEntry, out: Path, dtype: str) -> CachedSession:
     """Write one session's cache shards (under temporary names until all are written)."""
     slug = entry.shards[0].name.rsplit("-", 1)[0]
     writer = SessionShardWriter(out, slug, MAX_CACHE_SHARD_BYTES)
@@ -235,8 +329,8 @@ def cache_session(model: MMVAP, shards_dir: Path, entry: IndexEntry, out: Path, 
     except BaseException:
         writer.abort()
         raise
-    return {"source_shards": shard_fingerprints(entry), "cache_shards": [w.name for w in written],
-            "frames": entry.n_frames}  # fmt: skip
+    shards = [ShardInfo(w.name, w.sha256, w.bytes, w.samples) for w in written]
+    return CachedSession(shard_fingerprints(entry), shards, entry.n_frames)
 
 
 _WORKER: dict[str, Any] = {}
@@ -250,7 +344,7 @@ def _start_worker(config: dict, threads: int, digest: str) -> None:
     _WORKER["model"] = model
 
 
-def _cache_in_worker(shards_dir: Path, entry: IndexEntry, out: Path, dtype: str) -> dict[str, Any]:
+def _cache_in_worker(shards_dir: Path, entry: IndexEntry, out: Path, dtype: str) -> CachedSession:
     return cache_session(_WORKER["model"], shards_dir, entry, out, dtype)
 
 
@@ -262,33 +356,39 @@ def prepared_model(config: Config) -> MMVAP:
     return build_model(config).eval()
 
 
-def start_cache(out: Path, key: dict[str, Any], dtype: str, overwrite: bool) -> dict[str, Any]:
+def start_cache(out: Path, key: dict[str, Any], dtype: str, overwrite: bool) -> CacheInfo:
     """The cache info to continue: an existing one with the same key (resume), or a new one."""
     path = Path(out) / CACHE_INFO
     if path.is_file():
-        info = json.loads(path.read_text())
+        try:
+            info = read_cache_info(out)
+        except CacheError:
+            if not overwrite:
+                raise
+            info = CacheInfo({}, dtype, {})  # unreadable (or another format): nothing listed to remove
         if not overwrite:
-            differ = key_differences(info.get("key", {}), key) + (["dtype"] if info.get("dtype") != dtype else [])
+            differ = key_differences(info.key, key) + (["dtype"] if info.dtype != dtype else [])
             if differ:
                 raise CacheError(
                     f"{out} holds a cache for another setup ({', '.join(differ)} differ): "
                     "choose another --out or pass --overwrite"
                 )
             return info
-        for record in info.get("sessions", {}).values():
-            for shard in record["cache_shards"]:
-                (Path(out) / shard).unlink(missing_ok=True)
-    info = {"key": key, "dtype": dtype, "sessions": {}}
-    write_json_file(path, info)
+        for record in info.sessions.values():
+            for shard in record.cache_shards:
+                (Path(out) / shard.name).unlink(missing_ok=True)
+    info = CacheInfo(key, dtype, {})
+    write_json_file(path, info.to_dict())
     return info
 
 
 def build_cache(
     config: Config, shards_dir: Path, out: Path, dtype: str = "float16", jobs: int = 1,
-    overwrite: bool = False, progress: bool = True, sessions: Iterable[str] | None = None,
+    overwrite: bool = False, progress: bool = True, sessions: Iterable[str] | None = None, verify: bool = False,
 ) -> dict[str, Any]:
     """Cache the frontend outputs of the indexed sessions (``sessions``: these ids only);
-    resumes where a previous run stopped."""
+    resumes where a previous run stopped, and computes again the sessions whose cache shards
+    are missing or resized (``verify``: or whose sha256 differs), listed under "damaged"."""
     from tqdm import tqdm
 
     if dtype not in DTYPES:
@@ -302,19 +402,22 @@ def build_cache(
     if sessions is not None:
         wanted = set(sessions)
         entries = [e for e in entries if e.id in wanted]
-    todo = [e for e in entries if info["sessions"].get(e.id, {}).get("source_shards") != shard_fingerprints(e)
-            or not all((out / n).is_file() for n in info["sessions"][e.id]["cache_shards"])]  # fmt: skip
+    damaged = {e.id: damaged_shards(out, info, e.id, verify, f"computing {e.id} again")
+               for e in entries if e.id in info.sessions}  # fmt: skip
+    todo = [e for e in entries if e.id not in info.sessions
+            or info.sessions[e.id].source_shards != shard_fingerprints(e) or damaged.get(e.id)]  # fmt: skip
     bar = tqdm(total=sum(e.n_frames for e in todo), unit="frame", desc="cache", disable=not progress)
     for entry, record in _run_sessions(model, config, shards_dir, todo, out, dtype, jobs):
-        info["sessions"][entry.id] = record
-        write_json_file(out / CACHE_INFO, info)
+        info.sessions[entry.id] = record
+        write_json_file(out / CACHE_INFO, info.to_dict())
         bar.update(entry.n_frames)
     bar.close()
-    return {"sessions": len(entries), "computed": len(todo), "skipped": len(entries) - len(todo), "out": str(out)}
+    return {"sessions": len(entries), "computed": len(todo), "skipped": len(entries) - len(todo), "out": str(out),
+            "damaged": [problem for problems in damaged.values() for problem in problems]}  # fmt: skip
 
 
 def _run_sessions(model: MMVAP, config: Config, shards_dir: Path, todo: list[IndexEntry], out: Path,
-                  dtype: str, jobs: int) -> Iterable[tuple[IndexEntry, dict[str, Any]]]:  # fmt: skip
+                  dtype: str, jobs: int) -> Iterable[tuple[IndexEntry, CachedSession]]:  # fmt: skip
     """(entry, record) per cached session, in this process or in ``jobs`` worker processes."""
     if jobs <= 1 or len(todo) <= 1:
         for entry in todo:
@@ -331,7 +434,7 @@ def _run_sessions(model: MMVAP, config: Config, shards_dir: Path, todo: list[Ind
 # --------------------------------------------------------------------------- using a cache
 
 
-def run_cache(model: MMVAP, config: Config, entries: Iterable[IndexEntry]) -> tuple[Path, dict[str, Any]] | None:
+def run_cache(model: MMVAP, config: Config, entries: Iterable[IndexEntry]) -> tuple[Path, CacheInfo] | None:
     """(folder, info) of the config's feature cache, checked against the model and sessions; None without one."""
     if not config.data.feature_cache:
         return None
@@ -348,13 +451,14 @@ def stream_inputs(
 
 def window_inputs(
     model: MMVAP, shards_dir: Path, entries: list[IndexEntry], spec: WindowSpec,
-    cache: tuple[Path, dict[str, Any]] | None,
+    cache: tuple[Path, CacheInfo] | None,
 ) -> dict[str, Any]:
     """The :class:`~vapmodel.data.WindowStream` arguments that pick a run's windows: from the
     feature ``cache`` (a checked (folder, info) of :func:`run_cache`) if given, else from the
     shards (with the frontend's lead-in), and the model's loader-side features."""
     common = {"spec": replace(spec, lead_frames=lead_frames(model.backbone)), "features_fn": WindowFeatures(model)}
     if cache is None:
-        return {"urls": shard_urls(shards_dir, entries), **common}
+        return {"urls": session_shards(shards_dir, entries), **common}
     folder, info = cache
-    return {"urls": cached_urls(folder, info, entries), "decode": CachedSampleDecoder(info["dtype"]), **common}
+    return {"urls": cached_urls(folder, info, entries), "decode": CachedSampleDecoder(info.dtype),
+            "listing": cache_listing(folder, info, entries), **common}

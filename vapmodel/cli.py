@@ -16,6 +16,7 @@ COMMANDS = (
     Command("report", "vapmodel.commands.report", "The paper's tables (I, II, IV) from cv outputs, markdown or LaTeX."),
     Command("predict", "vapmodel.commands.predict", "Per-frame predictions of a run on a recording, manifest or built session."),
     Command("serve", "vapmodel.commands.serve", "Stream a run live over WebSocket (40 ms frames in, JSON out)."),
+    Command("export", "vapmodel.commands.export", "Export a run: ONNX inference engine (fp32/int8) or model folder (hf)."),
 )
 
 DESCRIPTION = (

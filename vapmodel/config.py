@@ -3,27 +3,41 @@
 Packaged configs live in ``vapmodel/configs/<name>.yaml`` (``tiny``, ``talknet``,
 ``whisper_flamingo_small``, ``cpc_resnet`` and the paper profiles ``paper_*``);
 ``load_config`` accepts such a name or a path, and ``backbone=NAME`` (``--backbone``)
-starts from that backbone's packaged config. Every run writes its resolved config next to its checkpoints so a checkpoint can be
-rebuilt without the file it came from. Unknown keys are errors, never silently ignored.
+starts from that backbone's packaged config. Every run writes its resolved config next to
+its checkpoints so a checkpoint can be rebuilt without the file it came from.
+
+Reading, overrides and checks are :mod:`vapdata.settings`' (shared with `vapdata build`):
+unknown keys, a value outside its declared range, NaN, a YAML syntax error, an empty file
+or a duplicate key are ConfigErrors naming the file or ``--set`` and the key,
+never silently ignored.
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from vapdata.constants import FRAME_HZ
+from vapdata.errors import ConfigError
+from vapdata.settings import (
+    Sources,
+    build_settings,
+    check_settings,
+    digest,
+    plain,
+    read_yaml,
+    setting,
+)
 from vapmodel.backbone_names import BACKBONES
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 DEFAULT_CONFIG = "talknet"
 MODALITIES = ("av", "audio", "video")
 FINETUNE_MODES = ("lora", "frozen", "full")
+# Lightning's precision names, and auto (train.precision_for picks one for the machine).
+PRECISIONS = ("auto", "32-true", "32", "16-mixed", "bf16-mixed", "16-true", "bf16-true", "64-true")
 # The packaged config each backbone name stands for (``--backbone NAME``).
 BACKBONE_CONFIGS = {"talknet": "talknet", "whisper_flamingo": "whisper_flamingo_small", "cpc_resnet": "cpc_resnet"}
 # Settings that belong to a backbone: taken from its packaged config when a config written
@@ -32,40 +46,36 @@ BACKBONE_SETTINGS = {"model": ("finetune", "lora_r", "lora_alpha"), "data": ("ba
 SHARED_BACKBONE_OPTIONS = ("size",)  # backbone options every factory takes (tiny or base)
 
 
-class ConfigError(ValueError):
-    """A config file or override that does not fit the schema; the message says which key."""
-
-
 @dataclass
 class BackboneConfig:
     """Which backbone to build and the options passed to ``build_backbone(name, **options)``."""
 
-    name: str = "talknet"
-    options: dict[str, Any] = field(default_factory=dict)
+    name: str = setting("talknet", choices=BACKBONES)
+    options: dict[str, Any] = field(default_factory=dict)  # checked by the backbone's factory
 
 
 @dataclass
 class ModelConfig:
     """The layers MM-VAP adds on top of the backbone, and the ablation switches."""
 
-    dim: int = 256  # width of the inter-speaker stage (backbone output is projected to it)
-    layers: int = 3
-    heads: int = 4
-    ffn_mult: int = 4
-    dropout: float = 0.1
-    context_limit_s: float = 10.0  # attention sees at most this much past (ALiBi + hard limit)
+    dim: int = setting(256, ge=1)  # width of the inter-speaker stage (backbone output is projected to it)
+    layers: int = setting(3, ge=1)
+    heads: int = setting(4, ge=1)
+    ffn_mult: int = setting(4, ge=1)
+    dropout: float = setting(0.1, ge=0, lt=1)
+    context_limit_s: float = setting(10.0, gt=0)  # attention sees at most this much past (ALiBi + hard limit)
     causal: bool = True  # False reproduces the paper's non-causal setting (reported as such)
-    modality: str = "av"  # av | audio (faces blanked) | video (audio silenced)
-    finetune: str = "lora"  # lora | frozen | full (how the backbone is trained)
-    lora_r: int | None = None  # None: the backbone's default
-    lora_alpha: int | None = None
+    modality: str = setting("av", choices=MODALITIES)  # av | audio (faces blanked) | video (audio silenced)
+    finetune: str = setting("lora", choices=FINETUNE_MODES)  # lora | frozen | full (how the backbone is trained)
+    lora_r: int | None = setting(None, ge=1)  # None: the backbone's default
+    lora_alpha: int | None = setting(None, ge=1)
 
 
 @dataclass
 class LossConfig:
     """L = L_VA + L_VAP + mu · L_sem."""
 
-    mu: float = 0.1
+    mu: float = setting(0.1, ge=0)
     semantic: bool = True  # False: the "no L_sem" ablation
 
 
@@ -73,18 +83,18 @@ class LossConfig:
 class DataConfig:
     """Windows, selection and loader settings."""
 
-    frame_hz: int = FRAME_HZ  # must equal the shards' rate
-    context_s: float = 10.0  # model input per window
-    future_s: float = 2.0  # extra VA after the context for the labels of its last frames
-    stride_s: float = 0.5
-    bin_times: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)
-    batch_size: int = 8
-    num_workers: int = 2
-    shuffle_buffer: int = 256
-    swap_prob: float = 0.5  # speaker-swap augmentation (audio, faces, masks and VA together)
+    frame_hz: int = setting(FRAME_HZ, ge=1)  # must equal the shards' rate
+    context_s: float = setting(10.0, gt=0)  # model input per window
+    future_s: float = setting(2.0, ge=0)  # extra VA after the context for the labels of its last frames
+    stride_s: float = setting(0.5, gt=0)
+    bin_times: tuple[float, ...] = setting((0.2, 0.4, 0.6, 0.8), gt=0)
+    batch_size: int = setting(8, ge=1)
+    num_workers: int = setting(2, ge=0)
+    shuffle_buffer: int = setting(256, ge=0)  # 0 or 1: no shuffling
+    swap_prob: float = setting(0.5, ge=0, le=1)  # speaker-swap augmentation (audio, faces, masks and VA together)
     corpora: list[str] = field(default_factory=list)  # empty: every corpus in the index
     languages: list[str] = field(default_factory=list)  # empty: every language
-    fold: int = 0
+    fold: int = setting(0, ge=0)
     feature_cache: str | None = None  # `vapmodel cache --out` folder: frozen-frontend features (vapmodel.cache)
 
 
@@ -92,27 +102,28 @@ class DataConfig:
 class TrainConfig:
     """Optimiser, schedule and trainer settings."""
 
-    epochs: int = 8
-    lr: float = 1e-4
-    weight_decay: float = 0.01
-    warmup_frac: float = 0.05
-    grad_clip: float = 1.0
-    patience: int = 3  # early stopping on validation loss (epochs)
-    precision: str = "auto"  # auto: bf16-mixed on GPUs with bf16, 16-mixed on others, 32 on CPU
-    seed: int = 0
+    epochs: int = setting(8, ge=1)
+    lr: float = setting(1e-4, gt=0)
+    weight_decay: float = setting(0.01, ge=0)
+    warmup_frac: float = setting(0.05, ge=0, lt=1)
+    grad_clip: float = setting(1.0, ge=0)  # 0: no clipping
+    patience: int = setting(3, ge=0)  # early stopping on validation loss (epochs)
+    precision: str = setting("auto", choices=PRECISIONS)  # auto: bf16-mixed on GPUs with bf16, 16-mixed on others, 32 on CPU
+    seed: int = setting(0, ge=0)
     val_events: bool = True  # session-level event metrics at each validation
-    log_every_n_steps: int = 10
-    max_steps_per_epoch: int = 0  # 0: a full pass over the training windows
+    log_every_n_steps: int = setting(10, ge=1)
+    max_steps_per_epoch: int = setting(0, ge=0)  # 0: a full pass over the training windows
+    checkpoint_every_n_steps: int = setting(500, ge=0)  # resume points between validations; 0: none
 
 
 @dataclass
 class EvalConfig:
     """Session-level sliding inference."""
 
-    step_s: float = 0.5  # frames predicted per window; each frame sees >= context - step of past
-    batch_size: int = 16
-    lookahead_s: float = 0.5  # non-causal models: every frame sees exactly this much future (ours)
-    balance_seed: int = 0  # seed of the balanced protocol's subsampling
+    step_s: float = setting(0.5, gt=0)  # frames predicted per window; each frame sees >= context - step of past
+    batch_size: int = setting(16, ge=1)
+    lookahead_s: float = setting(0.5, ge=0)  # non-causal models: every frame sees exactly this much future (ours)
+    balance_seed: int = setting(0, ge=0)  # seed of the balanced protocol's subsampling
 
 
 @dataclass
@@ -127,13 +138,18 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return _plain(dataclasses.asdict(self))
+        return plain(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
-        config = _build(cls, data, "")
+        """The config of a mapping (a run's config.yaml): types, ranges and cross-checks enforced."""
+        config = build_settings(cls, data)
         validate(config)
         return config
+
+    def fingerprint(self) -> str:
+        """Hash of every setting: equal for configs that train the same run."""
+        return digest(self.to_dict())
 
 
 def packaged_configs() -> list[str]:
@@ -165,22 +181,19 @@ def load_config(
     """
     if backbone is not None and backbone not in BACKBONE_CONFIGS:
         raise ConfigError(f"unknown backbone {backbone!r}; choose one of {', '.join(BACKBONES)}")
-    default = BACKBONE_CONFIGS[backbone] if backbone else DEFAULT_CONFIG
-    data = read_config_file(name_or_path or default)
+    path = resolve_config_path(name_or_path or (BACKBONE_CONFIGS[backbone] if backbone else DEFAULT_CONFIG))
+    data = read_yaml(path)
     if backbone is not None:
         data = for_backbone(data, backbone)
+    sources = Sources(path)
     for override in overrides:
-        apply_override(data, override)
-    return Config.from_dict(data)
+        sources.override(data, override)
+    return sources.build(lambda: Config.from_dict(data))
 
 
 def read_config_file(name_or_path: str | Path) -> dict[str, Any]:
-    """The mapping of sections in a packaged or user config file."""
-    path = resolve_config_path(name_or_path)
-    data = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path} must hold a mapping of sections, got {type(data).__name__}")
-    return data
+    """The mapping of sections in a packaged or user config file (strict: :func:`read_yaml`)."""
+    return read_yaml(resolve_config_path(name_or_path))
 
 
 def for_backbone(data: dict[str, Any], backbone: str) -> dict[str, Any]:
@@ -209,38 +222,22 @@ def for_backbone(data: dict[str, Any], backbone: str) -> dict[str, Any]:
     return moved
 
 
-def apply_override(data: dict[str, Any], override: str) -> None:
-    """Set ``section.key=value`` in a config mapping; the value is parsed as YAML (1e-4, [en,fr], true)."""
-    key, sep, text = override.partition("=")
-    if not sep or not key.strip():
-        raise ConfigError(f"override {override!r} must look like section.key=value, e.g. train.lr=3e-4")
-    parts = key.strip().split(".")
-    node = data
-    for part in parts[:-1]:
-        node = node.setdefault(part, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"override {override!r}: {part!r} is not a section")
-    node[parts[-1]] = yaml.safe_load(text) if text.strip() else None
-
-
 def validate(config: Config) -> None:
-    """Reject values that would only fail later, deep inside training."""
+    """Every value in its range (:func:`~vapdata.settings.check_settings`), then the checks
+    between settings: values that would only fail later, deep inside training."""
+    check_settings(config)
+    m, d, e = config.model, config.data, config.eval
     checks = [
-        (config.model.modality in MODALITIES, f"model.modality must be one of {MODALITIES}"),
-        (config.model.finetune in FINETUNE_MODES, f"model.finetune must be one of {FINETUNE_MODES}"),
-        (config.model.dim % config.model.heads == 0, "model.dim must be a multiple of model.heads"),
-        (config.model.context_limit_s > 0, "model.context_limit_s must be > 0"),
-        (config.data.context_s > 0 and config.data.stride_s > 0, "data.context_s and data.stride_s must be > 0"),
-        (config.data.future_s >= sum(config.data.bin_times) - 1e-9, "data.future_s must cover the projection window (sum of data.bin_times)"),
-        (config.data.batch_size >= 1, "data.batch_size must be >= 1"),
-        (0.0 <= config.data.swap_prob <= 1.0, "data.swap_prob must be in [0, 1]"),
-        (config.train.epochs >= 1, "train.epochs must be >= 1"),
-        (config.eval.step_s > 0 and config.eval.step_s < config.data.context_s, "eval.step_s must be in (0, data.context_s)"),
-        (0 <= config.eval.lookahead_s < config.data.context_s, "eval.lookahead_s must be in [0, data.context_s)"),
+        (m.dim % m.heads == 0, "model.dim/model.heads", "model.dim must be a multiple of model.heads"),
+        (d.future_s >= sum(d.bin_times) - 1e-9, "data.future_s/data.bin_times",
+         "data.future_s must cover the projection window (sum of data.bin_times)"),
+        (e.step_s < d.context_s, "eval.step_s/data.context_s", "eval.step_s must be in (0, data.context_s)"),
+        (e.lookahead_s < d.context_s, "eval.lookahead_s/data.context_s",
+         "eval.lookahead_s must be in [0, data.context_s)"),
     ]
-    for ok, message in checks:
+    for ok, key, message in checks:
         if not ok:
-            raise ConfigError(message)
+            raise ConfigError(message, key=key)
 
 
 def require_pretrained_weights(config: Config) -> None:
@@ -257,62 +254,3 @@ def require_pretrained_weights(config: Config) -> None:
             f"pretrained weights: set --set backbone.options.{keys[0]}=PATH (docs/backbones.md says where to "
             "get them), or --set model.finetune=full to train it from scratch"
         )
-
-
-def _build(cls: type, data: Any, where: str) -> Any:
-    """Instantiate dataclass ``cls`` from a mapping, recursing into nested dataclasses."""
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where or 'config'} must be a mapping, got {data!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(
-            f"unknown key(s) {', '.join(where + k for k in unknown)}; known: {', '.join(where + k for k in fields)}"
-        )
-    values = {}
-    for name, value in data.items():
-        default = getattr(cls(), name)
-        if dataclasses.is_dataclass(default):
-            values[name] = _build(type(default), value, f"{where}{name}.")
-        else:
-            values[name] = _coerce(value, default, f"{where}{name}")
-    return cls(**values)
-
-
-def _coerce(value: Any, default: Any, key: str) -> Any:
-    """Match the type of the default (int -> float allowed, lists -> tuples where needed)."""
-    if value is None or default is None:
-        return value
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key} must be true or false, got {value!r}")
-        return value
-    if isinstance(default, float) and not isinstance(value, bool):
-        return _number(value, key)  # YAML 1.1 reads 3e-4 as a string
-    if isinstance(default, tuple | list):
-        if isinstance(value, str):
-            value = [v.strip() for v in value.split(",") if v.strip()]
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key} must be a list, got {value!r}")
-        return type(default)(value)
-    if not isinstance(value, type(default)):
-        raise ConfigError(f"{key} must be {type(default).__name__}, got {value!r}")
-    return value
-
-
-def _number(value: Any, key: str) -> float:
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{key} must be a number, got {value!r}") from None
-
-
-def _plain(value: Any) -> Any:
-    """Tuples -> lists so that YAML dumps stay plain."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    return value

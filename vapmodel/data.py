@@ -19,11 +19,11 @@ window once, in order, without augmentation.
 
 from __future__ import annotations
 
-import json
+import hashlib
+import itertools
 import random
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,9 +32,9 @@ import webdataset as wds
 from torch import Tensor
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from vapdata.constants import BUILD_CONFIG_NAME, SAMPLES_PER_FRAME
-from vapdata.index import IndexEntry
+from vapdata.constants import SAMPLES_PER_FRAME
 from vapdata.shards import ChunkLayout, ChunkSpan, decode_sample, iter_indexed_samples
+from vapdata.shards.tario import ShardListing
 from vapmodel.config import DataConfig
 
 FeatureFn = Callable[[Tensor, Tensor], dict[str, Tensor]]
@@ -42,9 +42,11 @@ FeatureFn = Callable[[Tensor, Tensor], dict[str, Tensor]]
 
 @dataclass(frozen=True)
 class WindowSpec:
-    """Window geometry in frames (model input = context, label look-ahead = future) and the
-    chunk layout of the shards, which decides which chunk owns a window so that no window
-    is read twice."""
+    """Window geometry in frames (model input = context, label look-ahead = future).
+
+    Which chunk owns a window (so that no window is read twice) is decided by the layout
+    the chunk was built with: :func:`cut_windows` takes each chunk's ``meta.layout``;
+    ``layout`` serves callers that pass none (a plan of windows for a layout of their own)."""
 
     frame_hz: int = 25
     context_frames: int = 250
@@ -75,42 +77,11 @@ class WindowSpec:
         return (layout or self.layout).windows_in_chunk(chunk, self.window_frames, self.stride_s)
 
 
-def layout_from_build_config(shards_dir: Path) -> ChunkLayout:
-    """The chunk layout the shards were built with (``build_config.json``), else the default."""
-    path = Path(shards_dir) / BUILD_CONFIG_NAME
-    found = _find_layout(json.loads(path.read_text())) if path.is_file() else None
-    return ChunkLayout(**found) if found else ChunkLayout()
-
-
-def _find_layout(node: Any) -> dict | None:
-    keys = ("chunk_s", "window_s", "stride_s", "frame_hz")
-    if isinstance(node, dict):
-        if all(k in node for k in keys[:3]):
-            return {k: node[k] for k in keys if k in node}
-        for value in node.values():
-            if (found := _find_layout(value)) is not None:
-                return found
-    return None
-
-
 def count_windows(n_frames: int, spec: WindowSpec, layout: ChunkLayout | None = None) -> int:
     """Windows of a session of ``n_frames`` built with ``layout`` (default
     ``spec.layout``), as the loader cuts them from its chunks."""
     layout = layout or spec.layout
     return sum(len(spec.window_starts(chunk, layout)) for chunk in layout.chunks(n_frames))
-
-
-def session_layout(entry: IndexEntry, default: ChunkLayout) -> ChunkLayout:
-    """The chunk layout a session was built with (its index entry; ``default`` for
-    entries written before layouts were recorded per session)."""
-    found = entry.extra.get("chunk_layout")
-    return ChunkLayout(**found) if found else default
-
-
-def meta_layout(meta: dict, default: ChunkLayout) -> ChunkLayout:
-    """The chunk layout a sample was built with (its ``meta.json``), else ``default``."""
-    found = meta.get("layout")
-    return ChunkLayout(**found) if found else default
 
 
 def audio_channels_first(audio: np.ndarray) -> np.ndarray:
@@ -138,9 +109,9 @@ def cut_windows(chunk: Any, spec: WindowSpec) -> Iterator[dict[str, Any]]:
     meta = chunk.meta
     cached = getattr(chunk, "frontend", None)
     faces = None if cached is not None else np.asarray(chunk.faces)  # (2, F, 112, 112) uint8
-    first = int(meta["start_frame"])
-    span = ChunkSpan(int(meta["chunk_index"]), first, first + len(va), spec.frame_hz)
-    for start in spec.window_starts(span, meta_layout(meta, spec.layout)):
+    first = meta.start_frame
+    span = ChunkSpan(meta.chunk_index, first, first + len(va), spec.frame_hz)
+    for start in spec.window_starts(span, meta.layout):
         end = start + spec.context_frames
         if cached is not None:
             inputs = {"frontend": {name: value[:, start:end] for name, value in cached.items()}}
@@ -151,9 +122,9 @@ def cut_windows(chunk: Any, spec: WindowSpec) -> Iterator[dict[str, Any]]:
             **inputs,
             "face_mask": mask[start:end],
             "va": va[start : start + spec.window_frames],
-            "session": meta["session"],
-            "language": meta.get("language"),
-            "start_s": (int(meta["start_frame"]) + start) / spec.frame_hz,
+            "session": meta.session,
+            "language": meta.language,
+            "start_s": (first + start) / spec.frame_hz,
         }
 
 
@@ -240,10 +211,12 @@ def add_features(batch: dict[str, Any], features_fn: FeatureFn | None) -> dict[s
 SampleDecoder = Callable[[dict], Any]
 
 
-def decode_chunks(urls: Iterable[str], decode: SampleDecoder = decode_sample) -> Iterator[Any]:
+def decode_chunks(
+    urls: Iterable[str], decode: SampleDecoder = decode_sample, listing: ShardListing | None = None
+) -> Iterator[Any]:
     """Decoded chunks of the tar shards ``urls``, in order (vapdata.shards.Chunk by default;
-    the feature cache passes its own decoder)."""
-    for sample in iter_indexed_samples(urls):  # sizes and sample counts checked against the index
+    the feature cache passes its own decoder and the ``listing`` of its shards)."""
+    for sample in iter_indexed_samples(urls, listing=listing):  # sizes and sample counts checked
         yield decode(sample)
 
 
@@ -256,10 +229,38 @@ def worker_slot(split_ranks: bool = True) -> tuple[int, int]:
 
 
 def slot_quota(n_batches: int, slot: int, n_slots: int, world: int) -> int:
-    """Batches this slot yields so that every rank yields exactly ``n_batches``."""
+    """Batches this slot yields so that every rank yields exactly ``n_batches``.
+
+    The loader takes a rank's batches from its workers in turn, so batch i of the rank comes
+    from worker i % workers: this is how many of the first ``n_batches`` are the slot's.
+    """
     workers = n_slots // world
     worker = slot % workers
     return n_batches // workers + (1 if worker < n_batches % workers else 0)
+
+
+def resumed_slot(slot: int, n_slots: int, world: int, skip: int) -> int:
+    """The slot whose batches this worker yields when a pass starts after ``skip`` batches.
+
+    The loader asks worker 0 first, so the worker that would have given batch ``skip``
+    (worker ``skip % workers``) must be the one answering first: worker w plays slot
+    w + skip (mod workers) on its rank, and the batches come in the uninterrupted order.
+    """
+    workers = n_slots // world
+    rank, worker = divmod(slot, workers)
+    return rank * workers + (worker + skip) % workers
+
+
+def seed_worker_pass(seed: int, epoch: int, slot: int) -> None:
+    """Seed a loader worker's python, numpy and torch generators from (seed, epoch, slot).
+
+    Each pass of a worker then starts from the same random state whether the worker lived
+    through earlier epochs or was started by a resumed run (vapmodel.resume).
+    """
+    value = int.from_bytes(hashlib.sha256(f"{seed}-{epoch}-{slot}-worker".encode()).digest()[:4], "little")
+    random.seed(value)
+    np.random.seed(value)
+    torch.manual_seed(value)
 
 
 class WindowStream(IterableDataset):
@@ -284,11 +285,13 @@ class WindowStream(IterableDataset):
         shuffle_size: int = 0,
         split_ranks: bool = True,
         decode: SampleDecoder = decode_sample,
+        listing: ShardListing | None = None,
     ) -> None:
         super().__init__()
         if not urls:
             raise ValueError("no shards to read")
         self.decode = decode
+        self.listing = listing  # the shard records to check against (None: each directory's index)
         self.urls = sorted(urls)
         self.spec = spec
         self.batch_size = batch_size
@@ -299,10 +302,13 @@ class WindowStream(IterableDataset):
         self.shuffle_size = shuffle_size
         self.split_ranks = split_ranks
         self.epoch = 0
+        self.skip = 0  # batches of the first pass after set_epoch already trained on (a resumed run)
         self._passes = 0  # passes since set_epoch: persistent workers never see set_epoch again
 
-    def set_epoch(self, epoch: int) -> None:
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        """The next pass is ``epoch``, without its first ``skip`` batches (later passes: whole epochs)."""
         self.epoch = epoch
+        self.skip = skip
         self._passes = 0
 
     def __len__(self) -> int:
@@ -316,20 +322,28 @@ class WindowStream(IterableDataset):
         return self.batches_per_rank is not None
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        epoch = self.epoch + self._passes
+        epoch, skip = self.epoch + self._passes, self.skip if self._passes == 0 else 0
         self._passes += 1
         slot, n_slots = worker_slot(self.split_ranks or self.training)
-        windows = self._training_windows(epoch, slot, n_slots) if self.training else self._eval_windows(slot, n_slots)
+        if not self.training:
+            yield from self._batches(self._eval_windows(slot, n_slots))
+            return
+        _, world, _, _ = wds.utils.pytorch_worker_info()
+        slot = resumed_slot(slot, n_slots, world, skip)
+        if get_worker_info() is not None:
+            seed_worker_pass(self.seed, epoch, slot)
+        quota = slot_quota(self.batches_per_rank, slot, n_slots, world)
+        done = slot_quota(skip, slot, n_slots, world)  # what the interrupted run took from this slot
+        yield from self._batches(self._training_windows(epoch, slot, n_slots), done, quota)
+
+    def _batches(self, windows: Iterable[dict[str, Any]], start: int = 0, stop: int | None = None) -> Iterator[dict[str, Any]]:
+        """Batches ``start:stop`` of the windows with their features (skipped ones get none computed)."""
         batches = wds.batched(self.batch_size, collation_fn=collate_windows, partial=not self.training)(windows)
-        if self.training:
-            _, world, _, _ = wds.utils.pytorch_worker_info()
-            quota = slot_quota(self.batches_per_rank, slot, n_slots, world)
-            batches = (batch for batch, _ in zip(batches, range(quota)))
-        for batch in batches:
+        for batch in itertools.islice(batches, start, stop):
             yield add_features(batch, self.features_fn)
 
     def _eval_windows(self, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
-        for chunk in decode_chunks(self.urls[slot::n_slots], self.decode):
+        for chunk in decode_chunks(self.urls[slot::n_slots], self.decode, self.listing):
             yield from cut_windows(chunk, self.spec)
 
     def _training_windows(self, epoch: int, slot: int, n_slots: int) -> Iterator[dict[str, Any]]:
@@ -348,7 +362,7 @@ class WindowStream(IterableDataset):
         rng = random.Random(f"{self.seed}-{epoch}-{slot}-shards")
         while True:
             produced = 0
-            for chunk in decode_chunks(mine, self.decode):
+            for chunk in decode_chunks(mine, self.decode, self.listing):
                 for window in cut_windows(chunk, self.spec):
                     produced += 1
                     yield window
@@ -357,38 +371,41 @@ class WindowStream(IterableDataset):
             rng.shuffle(mine)
 
 
+PositionFn = Callable[[], tuple[int, int]]  # (epoch, batches of it already done)
+
+
 class EpochDataLoader(DataLoader):
-    """DataLoader that tells its :class:`WindowStream` the epoch before workers start.
+    """DataLoader that tells its :class:`WindowStream` where to start before workers start.
 
     Lightning sets epochs on samplers only; an iterable dataset needs it before
-    ``iter()`` copies it into the worker processes. ``epoch_fn`` gives the epoch (the
-    trainer's, so a resumed run continues the same shuffling); by default, a count of
-    passes.
+    ``iter()`` copies it into the worker processes. ``position_fn`` gives the epoch and
+    the batches of it already trained on (from the trainer's step count, so a resumed run
+    continues the same batches); by default, a count of passes from batch 0.
     """
 
-    def __init__(self, dataset: WindowStream, epoch_fn: Callable[[], int] | None = None, **kwargs: Any) -> None:
+    def __init__(self, dataset: WindowStream, position_fn: PositionFn | None = None, **kwargs: Any) -> None:
         super().__init__(dataset, batch_size=None, **kwargs)
-        self._epoch_fn = epoch_fn
+        self._position_fn = position_fn
         self._passes = 0
 
     def __iter__(self):
-        epoch = self._epoch_fn() if self._epoch_fn is not None else self._passes
-        self.dataset.set_epoch(epoch)
+        epoch, skip = self._position_fn() if self._position_fn is not None else (self._passes, 0)
+        self.dataset.set_epoch(epoch, skip)
         self._passes += 1
         return super().__iter__()
 
 
-def make_loader(
-    stream: WindowStream, num_workers: int, epoch_fn: Callable[[], int] | None = None
-) -> EpochDataLoader:
+def make_loader(stream: WindowStream, num_workers: int, position_fn: PositionFn | None = None) -> EpochDataLoader:
     """A loader over ``stream`` with as many workers as there are shards to share (at most).
 
     Workers decode, cut windows and compute features; they persist across epochs (the
     stream counts its passes, so each epoch still shuffles anew) and batches are pinned
-    for the copy to a GPU.
+    for the copy to a GPU. The loader draws its worker seeds from its own generator, never
+    from the global one the model's dropout uses (a resumed run restores that one).
     """
     workers = min(num_workers, len(stream.urls))
     return EpochDataLoader(
-        stream, epoch_fn=epoch_fn, num_workers=workers, pin_memory=torch.cuda.is_available(),
+        stream, position_fn=position_fn, num_workers=workers, pin_memory=torch.cuda.is_available(),
         prefetch_factor=2 if workers else None, persistent_workers=workers > 0,
+        generator=torch.Generator().manual_seed(stream.seed),
     )

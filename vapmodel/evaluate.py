@@ -32,7 +32,7 @@ from vapdata.constants import SAMPLES_PER_FRAME
 from vapdata.events import EVENT_TYPES, EventSamples, balance_events, event_samples, extract_events
 from vapdata.index import IndexEntry
 from vapdata.shards import Chunk
-from vapmodel.cache import run_cache
+from vapmodel.cache import CacheInfo, run_cache
 from vapmodel.config import Config
 from vapmodel.data import audio_channels_first
 from vapmodel.inference import (
@@ -48,6 +48,7 @@ from vapmodel.model import MMVAP
 from vapmodel.objective import p_now_p_future
 from vapmodel.runs import (
     RunError,
+    RunInfo,
     SelectionError,
     check_shards,
     eval_step_frames,
@@ -270,13 +271,13 @@ class Scoring:
 
     model: MMVAP
     config: Config
-    info: dict[str, Any]
+    info: RunInfo
     progress: bool = True
-    cache: tuple[Path, dict[str, Any]] | None = None  # checked by check_cache, for the run's own shards
+    cache: tuple[Path, CacheInfo] | None = None  # checked by check_cache, for the run's own shards
 
     def own_shards(self, shards_dir: Path) -> bool:
         """Whether these are the shards the run was trained on (the only ones its feature cache holds)."""
-        run_shards = self.info.get("shards")
+        run_shards = self.info.shards
         return bool(run_shards) and Path(shards_dir).resolve() == Path(run_shards).resolve()
 
     def check_cache(self, sources: list[tuple[Path, list[IndexEntry]]]) -> None:
@@ -322,13 +323,13 @@ def evaluate_run(
 
 
 def tuning_source(
-    shards_dir: Path, split: str, fold: int, corpora: list[str], languages: list[str], config: Config, info: dict
+    shards_dir: Path, split: str, fold: int, corpora: list[str], languages: list[str], config: Config, info: RunInfo
 ) -> tuple[Path, list[IndexEntry]]:
     """(shards, sessions) to tune thresholds on: the validation split of the same shards and
     selection, or for ``split="all"`` the run's own validation sessions."""
     if split == "all":
-        shards_dir = Path(info.get("shards") or "")
-        if not info.get("shards") or not shards_dir.is_dir():
+        shards_dir = Path(info.shards or "")
+        if not info.shards or not shards_dir.is_dir():
             raise RunError(f"the run's training shards {shards_dir} are gone: thresholds cannot be tuned; pass --no-tune")
         corpora, languages, fold = config.data.corpora, config.data.languages, config.data.fold
     entries = select_sessions(shards_dir, "val", fold, corpora, languages)
@@ -370,5 +371,5 @@ def report_meta(
         "inference": "each chunk once (vapmodel.inference)" if plan.lookahead is None
                      else "one window per frame, ending lookahead_s after it",
         "context_s": d.context_s, "step_s": plan.step / d.frame_hz,
-        "versions": tool_versions(), "trained": scoring.info.get("versions"),
+        "versions": tool_versions(), "trained": scoring.info.versions,
     }  # fmt: skip

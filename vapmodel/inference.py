@@ -29,7 +29,7 @@ import torch
 from tqdm import tqdm
 
 from vapdata.index import IndexEntry
-from vapdata.shards import iter_shard_chunks
+from vapdata.shards import iter_shard_chunks, session_shards
 from vapmodel.cache import CachedSampleDecoder, cached_urls
 from vapmodel.config import ConfigError
 from vapmodel.data import audio_channels_first, decode_chunks
@@ -41,7 +41,6 @@ from vapmodel.frontend import (
 )
 from vapmodel.model import MMVAP
 from vapmodel.objective import p_now_p_future
-from vapmodel.runs import shard_urls
 
 
 @dataclass
@@ -96,7 +95,7 @@ def blank_output(chunks: list[Any]) -> SessionOutput:
     for chunk in chunks:
         va[chunk.start_frame : chunk.start_frame + chunk.n_frames] = chunk.va
     zeros = np.zeros((n_frames, 2), np.float32)
-    return SessionOutput(chunks[0].meta["session"], chunks[0].meta.get("language"), va, zeros, zeros.copy())
+    return SessionOutput(chunks[0].meta.session, chunks[0].meta.language, va, zeros, zeros.copy())
 
 
 @torch.no_grad()
@@ -119,10 +118,10 @@ def session_chunks(shards_dir: Path, entry: IndexEntry, cache: Any = None) -> It
     """Decoded chunks of one session: from its shards, or from the feature cache
     (``cache``: a (folder, info) pair from :func:`vapmodel.cache.check_cache`)."""
     if cache is None:
-        yield from iter_shard_chunks(shard_urls(shards_dir, [entry]))  # sample counts checked against the index
+        yield from iter_shard_chunks(session_shards(shards_dir, [entry]))  # sample counts checked against the index
         return
     folder, info = cache
-    yield from decode_chunks(cached_urls(folder, info, [entry]), CachedSampleDecoder(info["dtype"]))
+    yield from decode_chunks(cached_urls(folder, info, [entry]), CachedSampleDecoder(info.dtype))
 
 
 def predict_sessions(

@@ -14,23 +14,35 @@ The inter-speaker layers are shared between the speakers, so swapping the speake
 inputs swaps their streams. Causal by default: with ``causal: false`` every attention
 also looks ahead within the context limit (the paper's non-causal setting). A causal
 model bounds its backbone by the same context limit (every attention, windowed
-statistic and recurrent window; see docs/backbones.md) and runs incrementally, one
-frame at a time, through :mod:`vapmodel.stream` with the same outputs as :meth:`MMVAP.predict`.
+statistic and recurrent window; see docs/backbones.md) and runs incrementally:
+:meth:`MMVAP.step` is one stream step, ``(inputs, state) -> (outputs, state)`` with the
+stream's state an explicit ``dict[str, Tensor]`` (:mod:`vapmodel.backbones.streaming`), and
+gives the same outputs as :meth:`MMVAP.predict` (:mod:`vapmodel.stream` drives it live).
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vapdata.constants import NO_FACE_GREY
+from vapdata.constants import NO_FACE_GREY, SAMPLES_PER_FRAME
 from vapmodel.backbones.base import Backbone
-from vapmodel.backbones.streaming import attention_mask, cached_attention, set_context_frames
+from vapmodel.backbones.streaming import (
+    State,
+    Stateful,
+    StepState,
+    attention_mask,
+    cached_attention,
+    name_state_layers,
+    set_context_frames,
+)
 from vapmodel.config import Config, LossConfig, ModelConfig
+from vapmodel.frontend import FrontendStep
 from vapmodel.frontend import encode as encode_backbone
 from vapmodel.objective import VAPCodec, semantic_loss, va_loss, vap_loss
 
@@ -73,32 +85,73 @@ class AttentionScope:
     bias: Tensor | None = None
 
 
-class Attention(nn.Module):
+FEW_ROWS = 4  # up to this many rows (a stream step's 2 speakers), a CPU linear runs as W·xᵀ
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``F.linear(x, weight, bias)``; for a few rows on the CPU as (W·xᵀ)ᵀ, the same products
+    in the kernel that reads the weight in its stored order (a stream step, whose weights
+    come from memory, takes ~40 % less time in it; with more rows it is no faster)."""
+    rows = x.numel() // x.shape[-1] if x.shape[-1] else 0
+    if not 0 < rows <= FEW_ROWS or x.device.type != "cpu":
+        return F.linear(x, weight, bias)
+    columns = x.reshape(rows, -1).t()
+    out = torch.mm(weight, columns) if bias is None else torch.addmm(bias[:, None], weight, columns)
+    return out.t().contiguous().view(*x.shape[:-1], weight.shape[0])  # rows-first, as F.linear gives
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` (the same parameters and state-dict entries) through :func:`linear`."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return linear(x, self.weight, self.bias)
+
+
+class Attention(Stateful, nn.Module):
     """Multi-head attention with explicit q/k/v/out Linear layers (so LoRA can target them)."""
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
         super().__init__()
         self.heads = heads
         self.dropout = dropout
-        self.q_proj = nn.Linear(dim, dim)
-        self.k_proj = nn.Linear(dim, dim)
-        self.v_proj = nn.Linear(dim, dim)
-        self.out_proj = nn.Linear(dim, dim)
+        self.q_proj = Linear(dim, dim)
+        self.k_proj = Linear(dim, dim)
+        self.v_proj = Linear(dim, dim)
+        self.out_proj = Linear(dim, dim)
+        self._fused: tuple[tuple, Tensor, Tensor] | None = None  # see projections()
 
-    def forward(self, query: Tensor, key: Tensor, scope: AttentionScope) -> Tensor:
-        """Attend from ``query`` (B, T, D) to ``key`` (B, T, D), frame-aligned; streaming,
-        also to the cached keys and values of the last ``context_frames − 1`` frames."""
-        b, t, d = query.shape
-        q, k, v = (
-            proj(x).view(b, x.shape[1], self.heads, d // self.heads).transpose(1, 2)
-            for proj, x in ((self.q_proj, query), (self.k_proj, key), (self.v_proj, key))
-        )
+    def forward(self, x: Tensor, scope: AttentionScope, state: StepState | None = None, cross: bool = False) -> Tensor:
+        """Attend from each speaker's stream in ``x`` (B, 2, T, D) to itself, or with ``cross``
+        to the other speaker's, frame-aligned; streaming, also to the cached keys and values
+        of the last ``context_frames − 1`` frames."""
+        b, s, t, d = x.shape
+        q, kv = self.projections(x).split((d, 2 * d), dim=-1)
+        if cross:
+            kv = kv.flip(1)  # A <-> B: the keys and values of the other speaker
+        q, k, v = (part.reshape(b * s, t, self.heads, d // self.heads).transpose(1, 2) for part in (q, *kv.chunk(2, -1)))
         dropout = self.dropout if self.training else 0.0
         if scope.causal:
-            out = cached_attention(self, q, k, v, scope.context_frames, slopes=scope.slopes, dropout=dropout)
+            out = cached_attention(state, self.state_key, q, k, v, scope.context_frames, slopes=scope.slopes,
+                                   dropout=dropout)
         else:
             out = F.scaled_dot_product_attention(q, k, v, attn_mask=scope.bias.to(q.dtype), dropout_p=dropout)
-        return self.out_proj(out.transpose(1, 2).reshape(b, t, d))
+        return self.out_proj(out.transpose(1, 2).reshape(b, s, t, d))
+
+    def projections(self, x: Tensor) -> Tensor:
+        """q, k and v of ``x`` side by side (…, 3D), as one matrix product where the three are
+        plain Linear layers: their weights joined once and kept while they stay the same (a
+        pass that trains them joins them every time, so their gradients flow)."""
+        layers = (self.q_proj, self.k_proj, self.v_proj)
+        if any(type(layer) is not Linear for layer in layers):  # adapted (LoRA): call each
+            return torch.cat([layer(x) for layer in layers], dim=-1)
+        params = [p for layer in layers for p in (layer.weight, layer.bias)]
+        if torch.is_grad_enabled() and any(p.requires_grad for p in params):
+            return linear(x, torch.cat(params[::2]), torch.cat(params[1::2]))
+        version = (torch.is_inference_mode_enabled(),
+                   *((p.data_ptr(), 0 if p.is_inference() else p._version) for p in params))
+        if self._fused is None or self._fused[0] != version:
+            self._fused = (version, torch.cat(params[::2]), torch.cat(params[1::2]))
+        return linear(x, *self._fused[1:])
 
 
 class InterSpeakerLayer(nn.Module):
@@ -112,21 +165,15 @@ class InterSpeakerLayer(nn.Module):
         self.cross_attn = Attention(dim, heads, dropout)
         self.ffn_norm = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(
-            nn.Linear(dim, ffn_mult * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(ffn_mult * dim, dim)
+            Linear(dim, ffn_mult * dim), nn.GELU(), nn.Dropout(dropout), Linear(ffn_mult * dim, dim)
         )
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: Tensor, scope: AttentionScope) -> Tensor:
+    def forward(self, x: Tensor, scope: AttentionScope, state: StepState | None = None) -> Tensor:
         """x (B, 2, T, D): both speakers; each attends to itself, then to the other speaker."""
-        b, s, t, d = x.shape
-        flat = x.reshape(b * s, t, d)
-        h = self.self_norm(flat)
-        flat = flat + self.drop(self.self_attn(h, h, scope))
-        h = self.cross_norm(flat)
-        other = h.view(b, s, t, d).flip(1).reshape(b * s, t, d)  # A <-> B, normalised once
-        flat = flat + self.drop(self.cross_attn(h, other, scope))
-        flat = flat + self.drop(self.ffn(self.ffn_norm(flat)))
-        return flat.view(b, s, t, d)
+        x = x + self.drop(self.self_attn(self.self_norm(x), scope, state))
+        x = x + self.drop(self.cross_attn(self.cross_norm(x), scope, state, cross=True))
+        return x + self.drop(self.ffn(self.ffn_norm(x)))
 
 
 class MMVAP(nn.Module):
@@ -151,16 +198,17 @@ class MMVAP(nn.Module):
         if self.config.causal:
             set_context_frames(backbone, self.context_frames)
         dim = self.config.dim
-        self.in_proj = nn.Identity() if backbone.dim == dim else nn.Linear(backbone.dim, dim)
+        self.in_proj = nn.Identity() if backbone.dim == dim else Linear(backbone.dim, dim)
         self.layers = nn.ModuleList(
             InterSpeakerLayer(dim, self.config.heads, self.config.ffn_mult, self.config.dropout)
             for _ in range(self.config.layers)
         )
         self.slopes = alibi_slopes(self.config.heads)
         self.out_norm = nn.LayerNorm(dim)
-        self.combine = nn.Linear(2 * dim, dim)
-        self.vap_head = nn.Linear(dim, self.codec.n_classes)
-        self.va_head = nn.Linear(dim, 1)
+        self.combine = Linear(2 * dim, dim)
+        self.vap_head = Linear(dim, self.codec.n_classes)
+        self.va_head = Linear(dim, 1)
+        name_state_layers(self)
 
     @property
     def causal(self) -> bool:
@@ -174,32 +222,49 @@ class MMVAP(nn.Module):
         """Names of the top-level modules MM-VAP adds around the backbone (always trainable)."""
         return [name for name, _ in self.named_children() if name != "backbone"]
 
-    def input_features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
+    def input_features(self, audio: Tensor, faces: Tensor, state: StepState | None = None) -> dict[str, Tensor]:
         """Backbone features (B, 2, …) per speaker from audio (B, 2, S) and faces (B, 2, T, H, W).
 
         Applies the modality ablation first: ``audio`` blanks the faces to mid-grey,
         ``video`` silences the audio. No learnable weights: safe in loader workers.
         """
-        if self.config.modality == "audio":
-            faces = torch.full_like(faces, NO_FACE_GREY)
-        elif self.config.modality == "video":
-            audio = torch.zeros_like(audio)
-        b, s = audio.shape[:2]
-        features = self.backbone.features(audio.flatten(0, 1), faces.flatten(0, 1))
-        return {name: value.unflatten(0, (b, s)) for name, value in features.items()}
+        inputs = self._audio(audio).flatten(0, 1), self._faces(faces).flatten(0, 1)
+        features = self.backbone.features(*inputs) if state is None else self.backbone.features(*inputs, state)
+        return _per_speaker(features, audio.shape[:2])
 
-    def forward(self, features: dict[str, Tensor]) -> ModelOutput:
-        """Logits from per-speaker features (each (B, 2, …), as :meth:`input_features` gives)."""
+    def trunk_input_features(self, audio: Tensor) -> dict[str, Tensor]:
+        """The trunk's features (B, 2, …) from audio (B, 2, S) alone, for a backbone with a
+        frontend split whose outputs come from elsewhere (the feature cache)."""
+        n_frames = audio.shape[-1] // SAMPLES_PER_FRAME
+        return _per_speaker(self.backbone.trunk_features(self._audio(audio).flatten(0, 1), n_frames), audio.shape[:2])
+
+    def frontend_input_features(self, faces: Tensor) -> dict[str, Tensor]:
+        """The frontend's inputs (B, 2, T, …) from faces (B, 2, T, H, W) alone (a window's lead-in)."""
+        return _per_speaker(self.backbone.frontend_features(self._faces(faces).flatten(0, 1)), faces.shape[:2])
+
+    def _audio(self, audio: Tensor) -> Tensor:
+        """The audio the model hears: silence under the ``video`` modality ablation."""
+        return torch.zeros_like(audio) if self.config.modality == "video" else audio
+
+    def _faces(self, faces: Tensor) -> Tensor:
+        """The faces the model sees: mid-grey under the ``audio`` modality ablation."""
+        return torch.full_like(faces, NO_FACE_GREY) if self.config.modality == "audio" else faces
+
+    def forward(self, features: dict[str, Tensor], state: StepState | None = None,
+                frontend: FrontendStep | None = None) -> ModelOutput:
+        """Logits from per-speaker features (each (B, 2, …), as :meth:`input_features` gives);
+        ``state``: the step's stream state (None offline), ``frontend``: see :meth:`step`."""
         first = next(iter(features.values()))
         b, s = first.shape[:2]
-        embeddings = encode_backbone(self.backbone, {k: v.flatten(0, 1) for k, v in features.items()})
+        flat = {k: v.flatten(0, 1) for k, v in features.items()}
+        embeddings = encode_backbone(self.backbone, flat, state, frontend)
         x = self.in_proj(embeddings).unflatten(0, (b, s))  # (B, 2, T, D)
         bias = None
         if not self.causal:
             bias = attention_bias(x.shape[2], torch.tensor(self.slopes), self.context_frames, False, x.device)
         scope = AttentionScope(self.slopes, self.context_frames, self.causal, bias)
         for layer in self.layers:
-            x = layer(x, scope)
+            x = layer(x, scope, state)
         x = self.out_norm(x)
         z = self.combine(torch.cat([x[:, 0], x[:, 1]], dim=-1))
         return ModelOutput(vap_logits=self.vap_head(z), va_logits=self.va_head(x).squeeze(-1).transpose(1, 2))
@@ -209,11 +274,25 @@ class MMVAP(nn.Module):
 
         One pass over all T frames, however long (a training window or a whole session):
         every attention and statistic is bounded by the same context limit, so a causal
-        model gives frame t the output that :class:`vapmodel.stream.StreamingPredictor`
-        gives it when fed the frames one at a time (inside an active stream state this
-        call is that incremental step).
+        model gives frame t the output that :meth:`step` gives it when fed the frames a few at
+        a time from an empty state (offline is that computation with no state kept).
         """
         return self(self.input_features(audio, faces))
+
+    def step(self, audio: Tensor, faces: Tensor, state: Mapping[str, Tensor],
+             frontend: FrontendStep | None = None) -> tuple[ModelOutput, State]:
+        """One stream step: the outputs of the next T frames and the stream's new state.
+
+        ``audio`` (B, 2, 640·T), ``faces`` (B, 2, T, 112, 112) as :meth:`predict` takes them;
+        ``state``: what the previous step returned (``{}`` at the stream's start), left
+        unchanged. ``frontend``: a callable ``(inputs, state) -> (outputs, frontend_state)``
+        that replaces the backbone's torch frontend (an exported engine), as
+        :func:`vapmodel.frontend.frontend_step` defines it. Needs a causal model with LoRA
+        merged (:func:`vapmodel.stream.prepare_model`).
+        """
+        carry = StepState(state)
+        output = self(self.input_features(audio, faces, carry), carry, frontend)
+        return output, carry.result()
 
     def train(self, mode: bool = True) -> MMVAP:
         """Keep a frozen or LoRA-adapted backbone in eval mode (its normalisation statistics stay)."""
@@ -221,6 +300,11 @@ class MMVAP(nn.Module):
         if self.config.finetune != "full":
             self.backbone.eval()
         return self
+
+
+def _per_speaker(features: dict[str, Tensor], batch_speakers: tuple[int, int]) -> dict[str, Tensor]:
+    """Backbone features of (B·2, …) as (B, 2, …)."""
+    return {name: value.unflatten(0, tuple(batch_speakers)) for name, value in features.items()}
 
 
 def compute_losses(
@@ -253,7 +337,7 @@ def configure_finetuning(model: MMVAP) -> MMVAP:
 
     The layers MM-VAP adds (projection, inter-speaker attention, heads) and the backbone's
     ``new_modules`` stay trainable in every mode; only pretrained weights freeze (peft
-    would otherwise freeze them too, ../shared/docs/reference.md §8).
+    would otherwise freeze them too; docs/backbones.md, LoRA).
     """
     mode = model.config.finetune
     if mode == "lora":

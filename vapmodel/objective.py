@@ -1,6 +1,6 @@
 """The VAP objective: projection-window labels, their codec, next-speaker probabilities, losses.
 
-Spec: ``docs/objective-and-events.md`` (``../shared/docs/reference.md`` §1). Two
+Spec: ``docs/objective-and-events.md``. Two
 speakers, channel 0 = A, channel 1 = B. The label of frame t encodes which of 4 future bins per speaker
 (0.2/0.4/0.6/0.8 s by default) are active over frames t+1 … t+horizon; the class index is
 ``sum bit[c][b] * 2**(4c + b)`` (A is the low nibble, bit 0 = A's nearest bin). Frame

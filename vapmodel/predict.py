@@ -7,7 +7,7 @@ path, each frame once, exactly as `vapmodel serve` runs a live stream:
 - recordings (``--audio A.wav [B.wav] --video A.mp4 B.mp4``, or a manifest session):
   audio at any rate and width is resampled to 16 kHz as the build does
   (:class:`vapdata.media.audio.AudioReader`), video at any frame rate is read on the
-  25 fps timeline (:func:`vapdata.media.video.iter_timeline_frames`) and its faces are
+  25 fps timeline (:class:`vapdata.media.video.TimelineStream`) and its faces are
   tracked live, causally, by the predictor; the session is trimmed to its shortest
   stream (:func:`vapdata.align.common_timeline`);
 - a session of built shards (``--shards DIR --session ID``): its stored audio, crops
@@ -33,19 +33,20 @@ from tqdm import tqdm
 
 from vapdata.align import common_timeline
 from vapdata.constants import FRAME_HZ, SAMPLE_RATE, SAMPLES_PER_FRAME, SPEAKER_KEYS
+from vapdata.errors import InputError
 from vapdata.fsutil import atomic_write_bytes
 from vapdata.index import read_index
 from vapdata.media.audio import AudioReader
-from vapdata.media.video import VideoError, iter_timeline_frames, probe_video
+from vapdata.media.video import TimelineStream, VideoError, probe_video
 from vapdata.session import Session
-from vapdata.shards import iter_shard_chunks
+from vapdata.shards import iter_session_frames
 from vapmodel.frames import FrameInput, step_frame
 
 COLUMNS = ("time_s", "frame", "p_now_a", "p_now_b", "p_future_a", "p_future_b", "va_a", "va_b", "face_a", "face_b")
 TABLE_SUFFIXES = (".parquet", ".csv")
 
 
-class PredictInputError(ValueError):
+class PredictInputError(InputError, ValueError):
     """An input that cannot be predicted; the message names the file and the fix."""
 
 
@@ -58,6 +59,8 @@ class FrameSource:
     frames: Iterable[FrameInput]
     warnings: list[str] = field(default_factory=list)
     cameras: bool = False  # raw camera frames: the predictor tracks the faces
+    roles: tuple[str, str] = SPEAKER_KEYS  # the speakers' roles in the session (NoXi: expert, novice)
+    media: list[Path] = field(default_factory=list)  # the recording's files (annotation tools link them)
 
 
 # --- recordings -------------------------------------------------------------------------
@@ -79,10 +82,12 @@ def recording_source(audio: Sequence[Path], video: Sequence[Path | None] = (), n
             durations[f"video_{key}"] = _video_info(path).duration_s
     timeline = common_timeline(durations, FRAME_HZ)
     if timeline.n_frames == 0:
-        raise PredictInputError(f"{audio[0]}: shorter than one 40 ms frame ({durations})")
+        lengths = ", ".join(f"{name} {seconds:.3f} s" for name, seconds in durations.items())
+        raise PredictInputError(f"{audio[0]}: shorter than one 40 ms frame ({lengths})")
     frames = _recording_frames(readers, video, timeline.n_frames)
     cameras = any(path is not None for path in video)
-    return FrameSource(name or audio[0].stem, timeline.n_frames, frames, list(timeline.warnings), cameras)
+    media = [*audio, *(path for path in video if path is not None)]
+    return FrameSource(name or audio[0].stem, timeline.n_frames, frames, list(timeline.warnings), cameras, media=media)
 
 
 def session_source(session: Session) -> FrameSource:
@@ -90,7 +95,9 @@ def session_source(session: Session) -> FrameSource:
     missing = [s.role for s in session.speakers if s.audio is None]
     if missing:
         raise PredictInputError(f"session {session.id}: no audio for {', '.join(missing)}; {'; '.join(session.notes)}")
-    return recording_source([s.audio for s in session.speakers], [s.video for s in session.speakers], session.id)
+    source = recording_source([s.audio for s in session.speakers], [s.video for s in session.speakers], session.id)
+    source.roles = tuple(s.role for s in session.speakers)
+    return source
 
 
 def manifest_source(path: Path, session_id: str | None = None) -> FrameSource:
@@ -168,7 +175,7 @@ def camera_frames(path: Path, n_frames: int) -> Iterator[np.ndarray]:
     Gray straight from the decoder's luma plane, as the build reads video for its crops.
     """
     try:
-        for _, gray in iter_timeline_frames(path, fps=FRAME_HZ, n_frames=n_frames, gray=True):
+        for _, gray in TimelineStream(path, fps=FRAME_HZ, n_frames=n_frames, gray=True):
             yield gray
     except VideoError as error:
         raise PredictInputError(str(error)) from None
@@ -188,21 +195,16 @@ def shard_source(shards_dir: Path, session_id: str) -> FrameSource:
         listed = ", ".join(e.id for e in entries[:10]) + (", ..." if len(entries) > 10 else "")
         raise PredictInputError(f"session {session_id!r} is not in {shards_dir}/index.jsonl (sessions: {listed})")
     paths = [Path(shards_dir) / shard.name for shard in entry.shards]
-    return FrameSource(entry.id, entry.n_frames, _shard_frames(paths, entry.n_frames))
+    roles = tuple(entry.roles or SPEAKER_KEYS)
+    return FrameSource(entry.id, entry.n_frames, _shard_frames(paths, entry.n_frames), roles=roles)
 
 
 def _shard_frames(paths: list[Path], n_frames: int) -> Iterator[FrameInput]:
     """Every frame once, in order, although consecutive chunks overlap."""
-    done = 0
-    for chunk in iter_shard_chunks(paths):
-        if chunk.start_frame > done:
-            raise PredictInputError(f"{chunk.key}: frames {done}-{chunk.start_frame} are in no chunk; rebuild the session")
-        for i in range(done - chunk.start_frame, chunk.n_frames):
+    for chunk, new in iter_session_frames(paths, n_frames):
+        for i in range(new.start, chunk.n_frames):
             audio = chunk.audio[:, i * SAMPLES_PER_FRAME : (i + 1) * SAMPLES_PER_FRAME]
             yield FrameInput(audio, chunk.faces[:, i], chunk.mask[i])
-        done = max(done, chunk.start_frame + chunk.n_frames)
-    if done != n_frames:
-        raise PredictInputError(f"{paths[0].parent}: the shards hold {done} frames, the index says {n_frames}")
 
 
 # --- the per-frame table ----------------------------------------------------------------

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from vapdata.errors import InputError
 from vapdata.events import EVENT_TYPES
 from vapdata.fsutil import atomic_write_bytes
 
@@ -128,7 +129,7 @@ EVENT_LABELS = {"shift_hold": "S/H", "short_long": "S/L", "shift_prediction": "S
                 "backchannel_prediction": "BC-pred"}  # fmt: skip
 
 
-class ReportError(ValueError):
+class ReportError(InputError, ValueError):
     """A report input that is not a `vapmodel cv` output or an evaluation report."""
 
 

@@ -20,23 +20,27 @@ from __future__ import annotations
 
 import json
 import logging
+import pickle
 import platform
 import time
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 import yaml
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save
 
+from vapdata.build.config import BuildConfig, BuildConfigFile
 from vapdata.constants import BUILD_CONFIG_NAME
+from vapdata.errors import InputError
 from vapdata.fsutil import atomic_write_bytes
 from vapdata.index import IndexEntry, face_lookahead_of, read_index
+from vapdata.records import Record, RecordError
 from vapdata.splits import load_splits, sessions_for
 from vapmodel.backbones.base import Backbone
 from vapmodel.config import Config, ConfigError
-from vapmodel.data import layout_from_build_config
 from vapmodel.model import MMVAP, build_model
 
 log = logging.getLogger(__name__)
@@ -44,15 +48,17 @@ log = logging.getLogger(__name__)
 CONFIG_FILE = "config.yaml"
 INFO_FILE = "run.json"
 RUN_FILES = (CONFIG_FILE, INFO_FILE)
+MODEL_WEIGHTS = "model.safetensors"  # a model folder (vapmodel.model_folder): its one set of weights
+MODEL_INFO = "model.json"  # ... and its provenance (the run's run.json under "run")
 DONE_FILE = "train_done.json"  # written when training finished (cv uses it to resume fold by fold)
 LAST_CHECKPOINT = Path("checkpoints") / "last.ckpt"
 
 
-class SelectionError(ValueError):
+class SelectionError(InputError, ValueError):
     """The split/fold/corpus/language selection is empty or the shards lack what it needs."""
 
 
-class RunError(ValueError):
+class RunError(InputError, ValueError):
     """A run directory or weight file that cannot be used; the message names the file and the fix."""
 
 
@@ -72,20 +78,13 @@ def select_sessions(
     return sorted(entries, key=lambda e: e.id)
 
 
-def shard_urls(shards_dir: Path, entries: list[IndexEntry]) -> list[str]:
-    """Paths of every shard of the sessions, in session order."""
-    return [str(Path(shards_dir) / shard.name) for e in entries for shard in e.shards]
-
-
 def shards_frame_hz(shards_dir: Path) -> float:
-    """The frame rate of a shard directory: its build_config.json layout, else the index's
-    frames per second of audio-visual time."""
-    if (Path(shards_dir) / BUILD_CONFIG_NAME).is_file():
-        return float(layout_from_build_config(shards_dir).frame_hz)
-    entries = [e for e in read_index(shards_dir) if e.duration_s > 0]
-    if not entries:
-        raise SelectionError(f"{shards_dir} has no sessions with a duration: rebuild its index with `vapdata index`")
-    return round(sum(e.n_frames for e in entries) / sum(e.duration_s for e in entries), 1)
+    """The frame rate of a shard directory: that of its sessions' chunk layouts (one rate)."""
+    rates = sorted({e.chunk_layout.frame_hz for e in read_index(shards_dir)})
+    if len(rates) != 1:
+        found = f"sessions at {', '.join(map(str, rates))} Hz" if rates else "no sessions"
+        raise SelectionError(f"{shards_dir} has {found}: a run needs shards of one frame rate")
+    return float(rates[0])
 
 
 def check_shards(config: Config, shards_dir: Path) -> int:
@@ -129,16 +128,81 @@ def eval_step_frames(config: Config) -> int:
     return max(1, int(round(config.eval.step_s * config.data.frame_hz)))
 
 
-def write_run_files(run_dir: Path, config: Config, info: dict[str, Any], shards_dir: Path | None = None) -> None:
+@dataclass(frozen=True)
+class RunInfo(Record):
+    """``run.json``: what a run was trained on and with (read back by evaluation, streaming
+    and model folders). Runs written before the file had a version (0) hold the same fields."""
+
+    VERSION_KEY: ClassVar[str] = "format_version"
+    VERSION: ClassVar[int] = 1
+    READABLE: ClassVar[tuple[int, ...]] = (0, 1)
+    MISSING_VERSION: ClassVar[int] = 0
+    UPGRADE_HINT: ClassVar[str] = "the run directory is damaged or from another tool: train it again"
+
+    shards: str | None  # the shard directory, resolved (None: a run not trained on shards)
+    causal: bool
+    fold: int = 0
+    selection: dict[str, list[str]] = field(default_factory=lambda: {"corpora": [], "languages": []})
+    sessions: dict[str, list[str]] = field(default_factory=lambda: {"train": [], "val": []})
+    train_windows: int = 0
+    parameters: dict[str, int] = field(default_factory=dict)  # total, trainable
+    versions: dict[str, str] = field(default_factory=dict)  # tool_versions() at training time
+    created: str = ""  # ISO time stamp
+    format_version: int = 1
+
+
+@dataclass(frozen=True)
+class LiveSettings(Record):
+    """What live use of a model must match: the rates, and its build's face detector, crop
+    preset and face look-ahead (None: the run had no build config)."""
+
+    frame_hz: int
+    sample_rate: int
+    detector: str | None
+    detector_options: dict[str, Any]
+    crop: str | None
+    face_lookahead_frames: int | None
+
+
+@dataclass(frozen=True)
+class ModelFolderInfo(Record):
+    """``model.json`` of a model folder (`vapmodel export --format hf`, :mod:`vapmodel.model_folder`)."""
+
+    VERSION_KEY: ClassVar[str] = "format_version"
+    VERSION: ClassVar[int] = 1
+    UPGRADE_HINT: ClassVar[str] = "export the model folder again with `vapmodel export --format hf`"
+
+    weights: str  # which weights of the run it holds: best or last
+    source_run: str  # the run directory it was exported from, resolved
+    exported: str  # ISO time stamp
+    versions: dict[str, str]  # tool_versions() at export time
+    live: LiveSettings
+    run: RunInfo  # the run's run.json
+    format_version: int = 1
+
+
+def write_run_files(run_dir: Path, config: Config, info: RunInfo, shards_dir: Path | None = None) -> None:
     """config.yaml and run.json of a new run (``info`` plus tool versions and a time stamp),
     and a copy of the shards' build_config.json: a run copied to a robot keeps the face
     detector and crop preset its inputs were made with (``StreamingPredictor.from_run``)."""
-    info = {**info, "versions": tool_versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    write_json_file(run_dir / INFO_FILE, info)
+    info = replace(info, versions=tool_versions(), created=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    write_json_file(run_dir / INFO_FILE, info.to_dict())
     atomic_write_bytes(run_dir / CONFIG_FILE, yaml.safe_dump(config.to_dict(), sort_keys=False).encode())
     build_config = Path(shards_dir) / BUILD_CONFIG_NAME if shards_dir is not None else None
     if build_config is not None and build_config.is_file():
         atomic_write_bytes(run_dir / BUILD_CONFIG_NAME, build_config.read_bytes())
+
+
+def run_build_config(run_dir: Path, info: RunInfo) -> BuildConfig | None:
+    """The build settings of a run's inputs: the build_config.json copied beside the run, else
+    the one of the shards it was trained on; None if neither is there."""
+    candidates = [Path(run_dir) / BUILD_CONFIG_NAME]
+    if info.shards:
+        candidates.append(Path(info.shards) / BUILD_CONFIG_NAME)
+    for path in candidates:
+        if path.is_file():
+            return BuildConfigFile.read(path).config
+    return None
 
 
 def write_json_file(path: Path, data: dict[str, Any]) -> None:
@@ -146,12 +210,52 @@ def write_json_file(path: Path, data: dict[str, Any]) -> None:
     atomic_write_bytes(path, (json.dumps(data, indent=2) + "\n").encode())
 
 
-def read_run_info(run_dir: Path) -> dict[str, Any]:
-    """run.json of a run directory."""
+def read_run_info(run_dir: Path) -> RunInfo:
+    """run.json of a run directory (RunError naming it when missing or malformed)."""
     path = Path(run_dir) / INFO_FILE
     if not path.is_file():
         raise RunError(f"{path} not found: {run_dir} is not a run directory of `vapmodel train`")
-    return json.loads(path.read_text())
+    try:
+        return RunInfo.read(path)
+    except RecordError as error:
+        raise RunError(str(error)) from None
+
+
+def resume_checkpoint(run_dir: Path) -> Path | None:
+    """The resume point of a run to continue (``checkpoints/last.ckpt``, checked readable), or
+    None for a run stopped before its first one: it starts again from the beginning, with a note.
+
+    A resume point still being written when the run was killed (``last.ckpt.partial``) is removed.
+    """
+    run_dir = Path(run_dir)
+    ckpt = run_dir / LAST_CHECKPOINT
+    partial_checkpoint(ckpt).unlink(missing_ok=True)
+    if not ckpt.is_file():
+        log.warning("%s has no checkpoint yet (it stopped before its first resume point): "
+                    "starting the run again from the beginning", run_dir)  # fmt: skip
+        return None
+    log.info("%s: resuming at step %d", run_dir, checkpoint_step(ckpt))
+    return ckpt
+
+
+def partial_checkpoint(ckpt: Path) -> Path:
+    """Where a resume point is written before it is renamed to ``ckpt`` (vapmodel.resume)."""
+    return Path(ckpt).with_name(Path(ckpt).name + ".partial")
+
+
+def checkpoint_step(ckpt: Path) -> int:
+    """Optimizer steps a Lightning checkpoint has taken (its documented ``global_step``).
+
+    Read with ``weights_only=True``: tensors and plain containers only, never code.
+    """
+    try:
+        return int(torch.load(ckpt, map_location="cpu", weights_only=True)["global_step"])
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, KeyError, TypeError, ValueError) as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise RunError(
+            f"{ckpt} is not a Lightning checkpoint of this toolkit ({first}); delete it, and "
+            f"`vapmodel train --resume {ckpt.parent.parent}` starts the run again from the beginning"
+        ) from None
 
 
 def save_weights(model: MMVAP, path: Path) -> None:
@@ -175,13 +279,39 @@ def load_weights(model: MMVAP, path: Path) -> None:
         ) from None
 
 
-def load_run(run_dir: Path, weights: str = "best", backbone: Backbone | None = None) -> tuple[MMVAP, Config, dict]:
-    """Model (eval mode), config and run.json of a run directory; ``weights`` best or last."""
+def load_run(run_dir: Path, weights: str = "best", backbone: Backbone | None = None) -> tuple[MMVAP, Config, RunInfo]:
+    """Model (eval mode), config and run.json of a run directory (``weights`` best or last) or
+    of a model folder (`vapmodel export --format hf`: its weights, and the run.json it keeps)."""
     run_dir = Path(run_dir)
-    missing = [name for name in (*RUN_FILES, f"{weights}.safetensors") if not (run_dir / name).is_file()]
-    if missing:
-        raise RunError(f"{run_dir} is not a finished run directory: missing {', '.join(missing)}")
+    weights_file, info = _model_folder_weights(run_dir, weights) if is_model_folder(run_dir) else (None, None)
+    if weights_file is None:
+        missing = [name for name in (*RUN_FILES, f"{weights}.safetensors") if not (run_dir / name).is_file()]
+        if missing:
+            raise RunError(f"{run_dir} is not a finished run directory: missing {', '.join(missing)} "
+                           "(nor a model folder of `vapmodel export --format hf`)")
+        weights_file, info = run_dir / f"{weights}.safetensors", read_run_info(run_dir)
     config = Config.from_dict(yaml.safe_load((run_dir / CONFIG_FILE).read_text()))
     model = build_model(config, backbone)
-    load_weights(model, run_dir / f"{weights}.safetensors")
-    return model.eval(), config, read_run_info(run_dir)
+    load_weights(model, weights_file)
+    return model.eval(), config, info
+
+
+def is_model_folder(path: Path) -> bool:
+    """Whether ``path`` is a model folder written by `vapmodel export --format hf`."""
+    return all((Path(path) / name).is_file() for name in (MODEL_WEIGHTS, MODEL_INFO, CONFIG_FILE))
+
+
+def _model_folder_weights(folder: Path, weights: str) -> tuple[Path, RunInfo]:
+    """A model folder's weights file and the run.json it recorded; says so when ``weights`` is not the exported set."""
+    info = read_model_folder_info(folder)
+    if weights != info.weights:
+        log.warning("%s holds the %s weights of its run only (not %s)", folder, info.weights, weights)
+    return folder / MODEL_WEIGHTS, info.run
+
+
+def read_model_folder_info(folder: Path) -> ModelFolderInfo:
+    """model.json of a model folder (RunError naming it when missing or malformed)."""
+    try:
+        return ModelFolderInfo.read(Path(folder) / MODEL_INFO)
+    except RecordError as error:
+        raise RunError(str(error)) from None

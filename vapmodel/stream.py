@@ -1,12 +1,16 @@
 """Live MM-VAP: one 40 ms frame in, that frame's predictions out, each frame computed once.
 
-:class:`StreamingPredictor` runs a causal :class:`~vapmodel.model.MMVAP` incrementally:
-every temporal convolution keeps its last inputs, every windowed statistic its last
-values, every attention the keys and values of the last ``context_frames − 1`` frames
-(see :mod:`vapmodel.backbones.streaming`), the MFCC / log-mel framing its last samples.
-Nothing of a past frame is recomputed, and the memory a stream holds stops growing once
-it has run for the context limit. Frame t of a stream gets the output that
-:meth:`MMVAP.predict` gives frame t of the whole session in one pass (to float rounding).
+:class:`StreamingPredictor` runs a causal :class:`~vapmodel.model.MMVAP` incrementally
+through its pure step function, ``model.step(inputs, state) -> (outputs, state)``: the
+stream's state is a plain ``dict[str, Tensor]`` the predictor holds (``sp.state``) and
+passes in, in which every temporal convolution keeps its last inputs, every windowed
+statistic its last values, every attention the keys and values of the last
+``context_frames − 1`` frames, the MFCC / log-mel framing its last samples (see
+:mod:`vapmodel.backbones.streaming`). Nothing of a past frame is recomputed, and the
+memory a stream holds stops growing once it has run for the context limit. Frame t of a
+stream gets the output that :meth:`MMVAP.predict` gives frame t of the whole session in
+one pass (to float rounding). Non-finite audio samples are replaced by silence, with one
+warning per stream (:func:`repair_nonfinite`), so a bad frame never poisons the state.
 
 Usage::
 
@@ -20,7 +24,7 @@ Usage::
 from __future__ import annotations
 
 import copy
-import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,22 +32,27 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from vapdata.build.config import BuildConfig
 from vapdata.constants import BUILD_CONFIG_NAME, CROP_SIZE, NO_FACE_GREY, SAMPLES_PER_FRAME
+from vapdata.errors import InputError
 from vapdata.faces import LiveFaceTracker
-from vapmodel.backbones.speed import fold_batchnorms, prepack_convolutions
-from vapmodel.backbones.streaming import StreamState
+from vapdata.media.audio import repair_nonfinite
+from vapmodel.backbones.speed import fold_batchnorms
+from vapmodel.backbones.streaming import State, name_state_layers, state_nbytes
+from vapmodel.frontend import FrontendStep
 from vapmodel.lora import merge_lora
 from vapmodel.model import MMVAP
 from vapmodel.objective import p_now_p_future
-from vapmodel.runs import load_run
+from vapmodel.runs import load_run, run_build_config
 
-__all__ = ["StepOutput", "StreamingError", "StreamingPredictor", "load_predictor", "prepare_model"]
+__all__ = ["StepOutput", "StreamingError", "StreamingPredictor", "load_predictor", "prepare_model",
+           "repair_nonfinite"]
 
 N_SPEAKERS = 2
 _PREPARED = "_prepared_for_streaming"  # set on the copies prepare_model makes
 
 
-class StreamingError(ValueError):
+class StreamingError(InputError, ValueError):
     """A model that cannot run incrementally, or a frame of the wrong shape; the message says why."""
 
 
@@ -84,7 +93,7 @@ def prepare_model(model: MMVAP) -> MMVAP:
         )
     model = merge_lora(copy.deepcopy(model).eval())
     fold_batchnorms(model.backbone, model.backbone.conv_batchnorm_pairs())
-    prepack_convolutions(model.backbone)
+    name_state_layers(model)  # the merged layers keep their names: the state's keys
     setattr(model, _PREPARED, True)
     return model
 
@@ -92,36 +101,52 @@ def prepare_model(model: MMVAP) -> MMVAP:
 class StreamingPredictor:
     """Incremental MM-VAP over one stream; create one per stream, sharing the model.
 
-    ``build_config``: the shards' ``build_config.json`` (dict), whose face detector and crop
-    preset :meth:`step_frames` tracks faces with; without it only :meth:`step` works.
+    ``build_config``: the shards' build settings (``build_config.json``'s ``config``), whose
+    face detector and crop preset :meth:`step_frames` tracks faces with; without it only
+    :meth:`step` works.
+    ``frontend``: a replacement of the backbone's per-frame frontend (an exported engine;
+    see :meth:`MMVAP.step`). The stream's state is :attr:`state`, a ``dict[str, Tensor]``
+    that each step replaces by the one the model's step function returns.
     """
 
-    def __init__(self, model: MMVAP, build_config: dict | None = None) -> None:
+    def __init__(self, model: MMVAP, build_config: BuildConfig | None = None,
+                 frontend: FrontendStep | None = None) -> None:
         self.model = prepare_model(model)
         self.build_config = build_config
-        self._state = StreamState()
+        self.frontend = frontend
+        self.state: State = {}
+        self.repaired_samples = 0  # non-finite audio samples replaced by 0 in this stream
         self._frame = 0
         self._trackers: list[LiveFaceTracker] | None = None
         parameter = next(self.model.parameters())
         self._device, self._dtype = parameter.device, parameter.dtype
 
     @classmethod
-    def from_run(cls, run_dir: str | Path, weights: str = "best", build_config: dict | None = None) -> StreamingPredictor:
+    def from_run(cls, run_dir: str | Path, weights: str = "best", build_config: BuildConfig | None = None,
+                 engine: str | Path | None = None, providers: list[str] | None = None) -> StreamingPredictor:
         """The predictor of a trained run directory (``best`` or ``last`` weights).
 
         The face tracker's settings come from ``build_config``, else from a
         ``build_config.json`` in the run directory, else from the one of the shards it was
-        trained on (run.json's ``shards``), when that is still there.
+        trained on (run.json's ``shards``), when that is still there. ``engine``: an engine
+        folder of this run (`vapmodel export --format onnx`) whose graphs compute the
+        frontend through ONNX Runtime (``providers``, default the CPU; as many threads as
+        torch has); one exported from other weights is refused (:class:`~vapmodel.engine.EngineError`).
         """
         run_dir = Path(run_dir)
         model, _, info = load_run(run_dir, weights)
         if build_config is None:
-            build_config = _find_build_config(run_dir, info)
-        return cls(model, build_config)
+            build_config = run_build_config(run_dir, info)
+        frontend = None
+        if engine is not None:
+            from vapmodel.engine import run_engine
+
+            frontend = run_engine(Path(engine), model, torch.get_num_threads(), providers)
+        return cls(model, build_config, frontend)
 
     def new_stream(self) -> StreamingPredictor:
-        """A predictor for another stream: the same (prepared) model and tracker settings, fresh state."""
-        return StreamingPredictor(self.model, self.build_config)
+        """A predictor for another stream: the same (prepared) model, frontend and tracker settings, fresh state."""
+        return StreamingPredictor(self.model, self.build_config, self.frontend)
 
     @property
     def frame_hz(self) -> int:
@@ -138,11 +163,12 @@ class StreamingPredictor:
 
     def state_bytes(self) -> int:
         """Memory the stream's buffers hold (flat once the stream is past the context limit)."""
-        return self._state.nbytes()
+        return state_nbytes(self.state)
 
     def reset(self) -> None:
         """Forget the stream (and the face tracks): the next step is frame 0 again."""
-        self._state.clear()
+        self.state = {}
+        self.repaired_samples = 0
         self._frame = 0
         for tracker in self._trackers or ():
             tracker.reset()
@@ -196,8 +222,8 @@ class StreamingPredictor:
         return self._run(audio_t, faces_t, present)
 
     def _run(self, audio: Tensor, faces: Tensor, present: np.ndarray) -> StepOutput:
-        with torch.inference_mode(), self._state.active():
-            out = self.model.predict(audio[None], faces[None])
+        with torch.inference_mode():
+            out, self.state = self.model.step(audio[None], faces[None], self.state, self.frontend)
         p_now, p_future = p_now_p_future(out.vap_logits[0].float().softmax(-1))
         va = out.va_logits[0].float().sigmoid()
         step = StepOutput(self._frame, p_now.cpu().numpy(), p_future.cpu().numpy(), va.cpu().numpy(), present.T)
@@ -210,7 +236,22 @@ class StreamingPredictor:
         if audio_t.shape != expected or n_frames < 1:
             raise StreamingError(f"audio must be {expected} float32 ({SAMPLES_PER_FRAME} samples per frame "
                                  f"and speaker), got {tuple(audio_t.shape)}")
+        clean, n_bad = repair_nonfinite(audio_t.numpy(force=True))
+        if n_bad:
+            audio_t = torch.from_numpy(clean)
+            self._note_repair(n_bad, n_frames)
         return audio_t.to(self._device, self._dtype)
+
+    def _note_repair(self, n_bad: int, n_frames: int) -> None:
+        """Count repaired samples; warn on the first repair of the stream (later ones are counted only)."""
+        if not self.repaired_samples:
+            frames = f"frame {self._frame}" if n_frames == 1 else f"frames {self._frame}–{self._frame + n_frames - 1}"
+            warnings.warn(
+                f"stream {frames}: {n_bad} non-finite audio sample(s) (NaN or inf) replaced by 0 (silence); "
+                "later repairs in this stream are counted in repaired_samples without a warning",
+                RuntimeWarning, stacklevel=4,
+            )
+        self.repaired_samples += n_bad
 
     def _faces(self, faces: np.ndarray | Tensor | None, mask: np.ndarray | Tensor | None,
                n_frames: int) -> tuple[Tensor, np.ndarray]:
@@ -237,22 +278,16 @@ class StreamingPredictor:
         return faces_t.to(self._device), present
 
 
-def load_predictor(run_dir: str | Path, weights: str = "best", threads: int = 1) -> StreamingPredictor:
-    """The streaming predictor of a trained run, stepping on ``threads`` torch CPU threads.
+def load_predictor(run_dir: str | Path, weights: str = "best", threads: int = 1, engine: str | Path | None = None,
+                   providers: list[str] | None = None) -> StreamingPredictor:
+    """The streaming predictor of a trained run, stepping on ``threads`` torch (and ONNX Runtime)
+    CPU threads, its frontend through the ``engine`` folder if one is given.
 
-    Raises :class:`~vapmodel.runs.RunError` (no such run or weights) or
-    :class:`StreamingError` (a run that cannot stream); callers word them for their users.
+    Raises :class:`~vapmodel.runs.RunError` (no such run or weights), :class:`StreamingError`
+    (a run that cannot stream) or :class:`~vapmodel.engine.EngineError` (an engine of other
+    weights); callers word them for their users.
     """
     torch.set_num_threads(threads)
-    return StreamingPredictor.from_run(run_dir, weights=weights)
+    return StreamingPredictor.from_run(run_dir, weights=weights, engine=engine, providers=providers)
 
 
-def _find_build_config(run_dir: Path, info: dict) -> dict | None:
-    """The build config beside the run, or of the shards it was trained on; None if neither is there."""
-    candidates = [run_dir / BUILD_CONFIG_NAME]
-    if info.get("shards"):
-        candidates.append(Path(info["shards"]) / BUILD_CONFIG_NAME)
-    for path in candidates:
-        if path.is_file():
-            return json.loads(path.read_text())
-    return None

@@ -9,7 +9,7 @@ own share of the shards and yields the same number of batches (see vapmodel.data
 from __future__ import annotations
 
 import os
-import pickle
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,24 +23,25 @@ from lightning.pytorch.strategies import DDPStrategy
 from vapdata.events import EVENT_TYPES
 from vapdata.index import IndexEntry
 from vapmodel.backbones.base import Backbone
-from vapmodel.cache import run_cache, window_inputs
+from vapmodel.cache import CacheInfo, run_cache, window_inputs
 from vapmodel.config import Config, require_pretrained_weights
 from vapmodel.data import (
     WindowSpec,
     WindowStream,
     count_windows,
-    layout_from_build_config,
     make_loader,
-    session_layout,
 )
 from vapmodel.evaluate import metric_report, scored_samples
 from vapmodel.model import MMVAP, build_model, compute_losses, count_parameters
+from vapmodel.model_folder import write_model_card
+from vapmodel.resume import ResumePoint
 from vapmodel.runs import (
     DONE_FILE,
     LAST_CHECKPOINT,
-    RunError,
+    RunInfo,
     SelectionError,
     check_shards,
+    resume_checkpoint,
     save_weights,
     select_sessions,
     write_json_file,
@@ -57,7 +58,7 @@ class RunData:
     spec: WindowSpec
     train: list[IndexEntry]
     val: list[IndexEntry]
-    cache: tuple[Path, dict[str, Any]] | None = None
+    cache: tuple[Path, CacheInfo] | None = None
 
     @classmethod
     def from_config(cls, shards_dir: Path, config: Config) -> RunData:
@@ -71,11 +72,11 @@ class RunData:
                     f"no {name} sessions in fold {d.fold} for corpora {d.corpora or 'all'} and "
                     f"languages {d.languages or 'all'}; check splits.json (`vapdata splits`) and the selection"
                 )
-        spec = WindowSpec.from_config(d, layout_from_build_config(shards_dir))
+        spec = WindowSpec.from_config(d)
         return cls(Path(shards_dir), spec, train, val)
 
     def n_train_windows(self) -> int:
-        return sum(count_windows(e.n_frames, self.spec, session_layout(e, self.spec.layout)) for e in self.train)
+        return sum(count_windows(e.n_frames, self.spec, e.chunk_layout) for e in self.train)
 
 
 class VAPModule(L.LightningModule):
@@ -86,7 +87,6 @@ class VAPModule(L.LightningModule):
         self.config = config
         self.model = model
         self.data = data
-        self.start_epoch = 0  # set on resume: the loader is built before Lightning restores its epoch
 
     # ----------------------------------------------------------------- data
     def batches_per_rank(self) -> int:
@@ -101,7 +101,12 @@ class VAPModule(L.LightningModule):
             **self._windows_of(self.data.train), batch_size=d.batch_size, batches_per_rank=self.batches_per_rank(),
             seed=self.config.train.seed, swap_prob=d.swap_prob, shuffle_size=d.shuffle_buffer,
         )
-        return make_loader(stream, d.num_workers, epoch_fn=lambda: max(self.current_epoch, self.start_epoch))
+        return make_loader(stream, d.num_workers, position_fn=self.data_position)
+
+    def data_position(self) -> tuple[int, int]:
+        """(epoch, batches of it already trained on) from the trainer's step count: where the
+        training stream starts, also in a run resumed mid-epoch (vapmodel.resume)."""
+        return divmod(self.trainer.global_step, self.batches_per_rank())
 
     def val_dataloader(self):
         d = self.config.data
@@ -153,7 +158,9 @@ class VAPModule(L.LightningModule):
         t = self.config.train
         params = [p for p in self.model.parameters() if p.requires_grad]
         optimizer = torch.optim.AdamW(params, lr=t.lr, weight_decay=t.weight_decay)
-        total = max(1, int(self.trainer.estimated_stepping_batches))
+        # not trainer.estimated_stepping_batches: it opens the training loader before a resumed
+        # run's step count is restored, and the loader's start follows from that count
+        total = max(1, t.epochs * self.batches_per_rank())
         warmup = int(t.warmup_frac * total)
         schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: linear_schedule(step, warmup, total))
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
@@ -224,17 +231,17 @@ def launcher_world() -> tuple[int, int] | None:
     return None
 
 
-def run_info(config: Config, data: RunData, model: MMVAP) -> dict[str, Any]:
+def run_info(config: Config, data: RunData, model: MMVAP) -> RunInfo:
     """What run.json records about a new run: shards, selection, sessions, model."""
-    return {
-        "shards": str(data.shards_dir.resolve()),
-        "fold": config.data.fold,
-        "selection": {"corpora": config.data.corpora, "languages": config.data.languages},
-        "sessions": {"train": [e.id for e in data.train], "val": [e.id for e in data.val]},
-        "train_windows": data.n_train_windows(),
-        "causal": model.causal,
-        "parameters": count_parameters(model),
-    }
+    return RunInfo(
+        shards=str(data.shards_dir.resolve()),
+        fold=config.data.fold,
+        selection={"corpora": list(config.data.corpora), "languages": list(config.data.languages)},
+        sessions={"train": [e.id for e in data.train], "val": [e.id for e in data.val]},
+        train_windows=data.n_train_windows(),
+        causal=model.causal,
+        parameters=count_parameters(model),
+    )
 
 
 def make_trainer(
@@ -250,7 +257,8 @@ def make_trainer(
     except ModuleNotFoundError:  # tensorboard is optional
         pass
     callbacks = [
-        ModelCheckpoint(run_dir / "checkpoints", filename="best", monitor="val/loss", save_last=True),
+        ModelCheckpoint(run_dir / "checkpoints", filename="best", monitor="val/loss"),
+        ResumePoint(run_dir / LAST_CHECKPOINT, t.checkpoint_every_n_steps),
         EarlyStopping(monitor="val/loss", patience=t.patience),
         ExportWeights(run_dir),
         *callbacks,
@@ -271,7 +279,8 @@ def train(
     config: Config, shards_dir: Path, run_dir: Path, backbone: Backbone | None = None,
     resume: bool = False, progress: bool = True, callbacks: list[L.Callback] = (), **trainer_overrides: Any,
 ) -> Path:
-    """Train MM-VAP on the shards; ``resume`` continues the run in ``run_dir`` from its last checkpoint."""
+    """Train MM-VAP on the shards; ``resume`` continues the run in ``run_dir`` from its last
+    resume point (exactly: vapmodel.resume), or starts it again if it stopped before its first."""
     run_dir = Path(run_dir)
     if backbone is None:
         require_pretrained_weights(config)
@@ -279,37 +288,22 @@ def train(
     data = RunData.from_config(shards_dir, config)
     model = build_model(config, backbone)
     data.cache = run_cache(model, config, [*data.train, *data.val])  # a feature cache that does not fit stops here
-    ckpt = run_dir / LAST_CHECKPOINT
-    if resume and not ckpt.is_file():
-        raise RunError(f"{ckpt} not found: nothing to resume in {run_dir}")
-    if not resume and int(os.environ.get("RANK", "0")) == 0:
+    ckpt = resume_checkpoint(run_dir) if resume else None
+    if ckpt is None and int(os.environ.get("RANK", "0")) == 0:
         write_run_files(run_dir, config, run_info(config, data, model), shards_dir)
     trainer = make_trainer(run_dir, config, progress, callbacks, **trainer_overrides)
     module = VAPModule(config, model, data)
-    if resume:
-        module.start_epoch = epochs_done(ckpt)
-    # weights_only: a checkpoint planted in the run directory cannot run code on resume
-    trainer.fit(module, ckpt_path=str(ckpt) if resume else None, weights_only=True)
+    with warnings.catch_warnings():
+        # the training stream starts where the step count says (VAPModule.data_position)
+        warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch ended")
+        # weights_only: a checkpoint planted in the run directory cannot run code on resume
+        trainer.fit(module, ckpt_path=str(ckpt) if ckpt else None, weights_only=True)
     if trainer.is_global_zero:
         done = {"epochs": trainer.current_epoch, "steps": trainer.global_step,
                 "best_val_loss": trainer.checkpoint_callback.best_model_score.item()
                 if trainer.checkpoint_callback.best_model_score is not None else None,
                 "stopped_early": trainer.current_epoch < config.train.epochs}  # fmt: skip
         write_json_file(run_dir / DONE_FILE, done)
+        write_model_card(run_dir)  # RUN/README.md: what the model is, its limits and licence, how to run it
     return run_dir
 
-
-def epochs_done(ckpt: Path) -> int:
-    """Training epochs a Lightning checkpoint has finished (the epoch a resume starts with).
-
-    Read with ``weights_only=True``: tensors and plain containers only, never code.
-    """
-    try:
-        state = torch.load(ckpt, map_location="cpu", weights_only=True)
-        return int(state["loops"]["fit_loop"]["epoch_progress"]["current"]["processed"])
-    except (pickle.UnpicklingError, RuntimeError, EOFError, KeyError, TypeError) as error:
-        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise RunError(
-            f"{ckpt} is not a Lightning checkpoint of this toolkit ({first}); "
-            "delete it and start a new run instead of --resume"
-        ) from None

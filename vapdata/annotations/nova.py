@@ -1,7 +1,7 @@
 """NOVA annotations: the ``.annotation`` XML header plus its ``.annotation~`` data file.
 
-Own implementation from the format description in ../shared/docs/reference.md §9 (the official
-readers are GPL or unmaintained). Supported: DISCRETE, FREE and CONTINUOUS schemes, the
+Own implementation of the format as docs/corpora.md ("NOVA annotation files") describes it
+(the official readers are GPL or unmaintained). Supported: DISCRETE, FREE and CONTINUOUS schemes, the
 ASCII and BINARY data encodings, GARBAGE labels (id -1), NaN scores, text written in
 UTF-8 or Windows ANSI (cp1252), and the binary FREE length defect of NOVA's writer (it
 stores a label's character count but writes its UTF-8 bytes): such files are recovered

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import math
 
+from vapdata.errors import InputError
+
 MAX_PLAUSIBLE_TIME_S = 1e7  # ~116 days: anything larger is a misread, not a time
 
 
-class AnnotationFormatError(ValueError):
+class AnnotationFormatError(InputError, ValueError):
     """An annotation file that cannot be read; the message names the file and row or byte."""
 
 

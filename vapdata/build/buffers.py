@@ -182,6 +182,7 @@ class ChunkStorage:
     """
 
     def __init__(self, capacity_frames: int) -> None:
+        self.capacity_frames = capacity_frames
         self.audio = np.empty((2, capacity_frames * SAMPLES_PER_FRAME), np.float32)
         self.face_rows = np.empty((2, capacity_frames, FACE_ROW), np.uint8)
 

@@ -25,7 +25,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from vapdata import __version__
-from vapdata.build.config import BuildConfig
+from vapdata.build.config import BuildConfig, BuildConfigFile
 from vapdata.build.lock import BuildLock
 from vapdata.build.plan import (
     existing_entries,
@@ -146,7 +146,7 @@ class CorpusBuild:
         self.finished_path.unlink(missing_ok=True)
         remove_partials(self.out_dir, mine)
         plan = plan_build(mine, self.out_dir, self.config, existing_entries(self.out_dir, self.index_path.name), force)
-        _write_json(self.out_dir / BUILD_CONFIG_NAME, {"config": self.config.to_json(), **self.provenance})
+        _write_json(self.out_dir / BUILD_CONFIG_NAME, BuildConfigFile(self.config, **self.provenance).to_dict())
         self.records = plan.skipped + plan.unusable
         self._write_report(finished=False)
         overall = tqdm(total=len(plan.to_build), desc="sessions", unit="session", disable=not progress)

@@ -19,6 +19,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from vapdata.errors import UsageError
 from vapdata.index import part_tag
 
 log = logging.getLogger(__name__)
@@ -27,7 +28,7 @@ WHOLE_LOCK = "build.lock"
 POLL_S = 1.0
 
 
-class BuildLockedError(RuntimeError):
+class BuildLockedError(UsageError, RuntimeError):
     """Another build holds the shard directory (the message names it and the fix)."""
 
 

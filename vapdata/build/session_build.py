@@ -2,8 +2,11 @@
 
 Both speakers' audio (resampled blocks) and face crops (one per 25 fps timeline frame)
 flow through rolling buffers that hold one chunk, so memory is bounded by the chunk
-length, not the session length. Each speaker's audio-video offset is estimated on the
-first chunk (and applied to the video when asked); every chunk is encoded as one sample;
+length, not the session length. Each speaker's audio-video offset is estimated over the
+whole session, from the mouth activity and audio energy of every chunk, on the frames
+where VA says the speaker talks: while the chunks are written, or, when the offset is to be
+applied to the video, in a first pass that reads the session without encoding it. Every
+chunk is encoded as one sample;
 the shards are written under temporary names and renamed only when the whole session
 succeeded.
 """
@@ -19,14 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vapdata import __version__
-from vapdata.align import (
-    OffsetEstimate,
-    audio_energy,
-    common_timeline,
-    estimate_av_offset,
-    mouth_activity,
-    unapplied_shift_warnings,
-)
+from vapdata.align import OffsetEstimate, OffsetTracks, common_timeline, unapplied_shift_warnings
 from vapdata.build.buffers import ChunkStorage, FaceBuffer, RollingBuffer
 from vapdata.build.config import BuildConfig, input_fingerprint
 from vapdata.build.media import MediaSources, SessionMedia
@@ -37,6 +33,7 @@ from vapdata.constants import (
     SHARD_FORMAT_VERSION,
     SPEAKER_KEYS,
 )
+from vapdata.errors import VapError
 from vapdata.faces.crop import crop_description
 from vapdata.index import IndexEntry, ShardInfo
 from vapdata.session import Session
@@ -47,10 +44,11 @@ from vapdata.shards import (
     encode_sample,
     sample_key,
 )
+from vapdata.shards.meta import SampleMeta
 from vapdata.shards.tario import WrittenShard
 
 
-class SessionBuildError(RuntimeError):
+class SessionBuildError(VapError, RuntimeError):
     """A session that could not be built; the message is the reason in the report."""
 
 
@@ -65,8 +63,10 @@ class SessionResult:
 class SessionBuild:
     """The state of one session's build: its streams, timeline, VA, offsets and storage.
 
-    Construction opens the streams, fixes the timeline and estimates the A/V offsets;
-    :meth:`write` encodes every chunk into shards; :meth:`result` describes what was built.
+    Construction opens the streams and fixes the timeline (with ``av_shift``, after a first
+    pass that estimates the A/V offsets); :meth:`write` encodes every chunk into shards
+    (and estimates the offsets on the way, without ``av_shift``); :meth:`result` describes
+    what was built.
     """
 
     def __init__(self, session: Session, config: BuildConfig, media: SessionMedia) -> None:
@@ -79,18 +79,28 @@ class SessionBuild:
         self.va = media.va(self.timeline.duration_s)
         self.va_segments = self.va.to_json()
         self.storage = ChunkStorage(min(config.layout.chunk_frames, self.timeline.n_frames))
+        self.speaking = self._va_frames()  # on the audio timeline, before any video shift
+        self.offsets: list[OffsetEstimate] = []
+        self.shifts = [0, 0]
+        self._open_streams()
+        if config.av_shift:
+            self.offsets = self._scan_offsets()
+            self.shifts = [o.shift_frames for o in self.offsets]
+            self._apply_shifts()
+
+    @property
+    def offsets_json(self) -> list[dict]:
+        return [o.to_json() for o in self.offsets]
+
+    def _open_streams(self) -> None:
+        """Both speakers' audio and face buffers from the start of the session (videos shifted)."""
         self.audio: list[RollingBuffer] = []
         self.audio_stats: list[Callable[[], dict]] = []
         for speaker in (0, 1):
-            blocks, stats = media.audio_blocks(speaker)
+            blocks, stats = self.media.audio_blocks(speaker)
             self.audio.append(RollingBuffer(blocks, self.storage.audio[speaker], fill=0.0))
             self.audio_stats.append(stats)
-        self.faces = self._face_buffers(self.timeline.n_frames, (0, 0))
-        self.offsets = self._probe_offsets()
-        self.offsets_json = [o.to_json() for o in self.offsets]
-        self.shifts = [o.shift_frames if config.av_shift else 0 for o in self.offsets]
-        if any(self.shifts):
-            self._apply_shifts()
+        self.faces = self._face_buffers(self.timeline.n_frames, self.shifts)
 
     def write(self, out_dir: str | os.PathLike, progress: bool) -> tuple[list[WrittenShard], list[dict], list[dict]]:
         """Encode every chunk into this session's shards; (shards, face stats, audio stats)."""
@@ -99,10 +109,15 @@ class SessionBuild:
             spans = self.config.layout.chunks(self.timeline.n_frames)
             static = self._static_meta(len(spans))
             va_frames = self._va_frames()
+            tracks = None if self.offsets else OffsetTracks(self.timeline.n_frames, self.config.crop)
             bar = tqdm(spans, desc=self.session.id, unit="chunk", leave=False, disable=not progress)
             for span in bar:
                 chunk = self._read_chunk(span, va_frames, static)
+                if tracks is not None:
+                    tracks.add(span.start_frame, chunk.faces, chunk.mask, chunk.audio)
                 writer.write(encode_sample(chunk, self.config.codec))
+            if tracks is not None:
+                self.offsets = tracks.estimates(self.speaking)
             for buffer in self.audio:
                 buffer.drain()  # read to the end so the level statistics cover the whole file
             face_stats = [f.stats() for f in self.faces]
@@ -133,15 +148,13 @@ class SessionBuild:
             input_fingerprint=input_fingerprint(session),
             config_fingerprint=self.config.fingerprint(),
             tool_version=__version__,
-            extra={
-                "roles": [s.role for s in session.speakers],
-                "av_offsets": self.offsets_json,
-                "av_shift_frames": self.shifts,
-                "chunk_layout": self.config.layout.to_json(),
-                "crop": self.config.crop,
-                "face_lookahead": self.config.face_lookahead,
-                "original_name": session.original_name,
-            },
+            roles=[s.role for s in session.speakers],
+            av_offsets=self.offsets_json,
+            av_shift_frames=self.shifts,
+            chunk_layout=self.config.layout,
+            crop=self.config.crop,
+            face_lookahead=self.config.face_lookahead,
+            original_name=session.original_name,
         )
         report = {
             "id": session.id,
@@ -170,24 +183,24 @@ class SessionBuild:
             for s in (0, 1)
         ]
 
-    def _probe_offsets(self) -> list[OffsetEstimate]:
-        """Offsets estimated on the first chunk (the data the buffers hold anyway)."""
-        end = min(self.config.layout.chunk_frames, self.timeline.n_frames)
-        estimates = []
-        for samples, face in zip(self.audio, self.faces):
-            crops, present = face.take(0, end)
-            energy = audio_energy(samples.take(0, end * SAMPLES_PER_FRAME))
-            estimates.append(estimate_av_offset(mouth_activity(crops, present, self.config.crop), energy))
-        return estimates
+    def _scan_offsets(self) -> list[OffsetEstimate]:
+        """A first pass over the whole session (read, not encoded): both speakers' offsets."""
+        n_frames = self.timeline.n_frames
+        tracks = OffsetTracks(n_frames, self.config.crop)
+        for start in range(0, n_frames, self.storage.capacity_frames):
+            end = min(start + self.storage.capacity_frames, n_frames)
+            audio, present = self._take(start, end)
+            tracks.add(start, self.storage.faces(end - start), present, audio)
+        return tracks.estimates(self.speaking)
 
     def _apply_shifts(self) -> None:
-        """Timeline and face streams with each video delayed by its shift (frames)."""
+        """Timeline and streams reopened, each video delayed by its shift (frames)."""
         shifted = dict(self.durations)
         for key, shift in zip(SPEAKER_KEYS, self.shifts):
             if f"video_{key}" in shifted:
                 shifted[f"video_{key}"] -= max(shift, 0) / FRAME_HZ
         self.timeline = common_timeline(shifted)
-        self.faces = self._face_buffers(self.timeline.n_frames, self.shifts)
+        self._open_streams()
 
     def _va_frames(self) -> np.ndarray:
         """Session VA frames (n_frames, 2) uint8, padded or cut to the timeline."""
@@ -211,41 +224,46 @@ class SessionBuild:
             "sample_rate": SAMPLE_RATE,
             "session_n_frames": self.timeline.n_frames,
             "n_chunks": n_chunks,
-            "layout": self.config.layout.to_json(),
+            "layout": self.config.layout,
             "va_source": self.va.source,
             "detector": detector,
             "crop": crop_description(self.config.crop, detector.get("name", "")),
             "face_lookahead": self.config.face_lookahead,
             "face_codec": self.config.codec.to_json(),
-            "av_offsets": self.offsets_json,
             "av_shift_applied": [s / FRAME_HZ for s in self.shifts],
             "tool_version": __version__,
         }
 
     def _read_chunk(self, span: ChunkSpan, va_frames: np.ndarray, static: dict) -> Chunk:
         """Chunk ``span`` as views of the storage (both speakers' buffers advanced to it)."""
-        first, last = span.sample_range(SAMPLE_RATE)
-        for buffer in self.audio:
-            buffer.take(first, last)
-        present = [face.take(span.start_frame, span.end_frame)[1] for face in self.faces]
-        meta = {
+        audio, present = self._take(span.start_frame, span.end_frame)
+        meta = SampleMeta(
             **static,
-            "chunk_index": span.index,
-            "start_frame": span.start_frame,
-            "n_frames": span.n_frames,
-            "start_s": span.start_s,
-            "end_s": span.end_s,
-        }
+            chunk_index=span.index,
+            start_frame=span.start_frame,
+            n_frames=span.n_frames,
+            start_s=span.start_s,
+            end_s=span.end_s,
+        )
         return Chunk(
             key=sample_key(self.session.slug, span.index),
-            audio=self.storage.audio[:, : last - first],
+            audio=audio,
             faces=self.storage.faces(span.n_frames),
-            mask=np.stack(present, axis=1),
+            mask=present,
             boxes=self.storage.boxes(span.n_frames),
             va=va_frames[span.start_frame : span.end_frame],
             va_segments=_segments_in(self.va_segments, span.start_s, span.end_s),
             meta=meta,
         )
+
+
+    def _take(self, start_frame: int, end_frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Both speakers' buffers advanced to frames [start, end): audio (2, samples) as a view
+        of the storage and face flags (n, 2); the crops are ``storage.faces(n)``."""
+        for buffer in self.audio:
+            buffer.take(start_frame * SAMPLES_PER_FRAME, end_frame * SAMPLES_PER_FRAME)
+        present = [face.take(start_frame, end_frame)[1] for face in self.faces]
+        return self.storage.audio[:, : (end_frame - start_frame) * SAMPLES_PER_FRAME], np.stack(present, axis=1)
 
 
 def build_session(

@@ -45,7 +45,7 @@ def format_summary(entries) -> str:
             f"  events: {events}",
         ]
     for entry in entries:
-        offsets = describe_offsets(entry.extra.get("av_offsets"), SPEAKER_KEYS)
+        offsets = describe_offsets(entry.av_offsets, SPEAKER_KEYS)
         lines.append(f"  {entry.id}: {entry.duration_s / 60:.1f} min, VA {entry.va_source}, "
                      f"faces {', '.join(f'{c:.0%}' for c in entry.face_coverage)}, {offsets}")
     return "\n".join(lines)
@@ -58,7 +58,7 @@ def draw_contact_sheet(chunk, path: str, start_s: float, seconds: float, n_faces
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    first = max(0, int(round((start_s - chunk.meta["start_s"]) * FRAME_HZ)))
+    first = max(0, int(round((start_s - chunk.meta.start_s) * FRAME_HZ)))
     last = min(chunk.n_frames, first + int(seconds * FRAME_HZ))
     picks = np.linspace(first, last - 1, n_faces).astype(int)
     figure = plt.figure(figsize=(1.2 * n_faces, 4.2))
@@ -73,29 +73,26 @@ def draw_contact_sheet(chunk, path: str, start_s: float, seconds: float, n_faces
                 axis.set_title("no face", fontsize=7, color="red")
             if column == 0:
                 axis.set_ylabel(name)
-    times = chunk.meta["start_s"] + np.arange(first, last) / FRAME_HZ
+    times = chunk.meta.start_s + np.arange(first, last) / FRAME_HZ
     axis = figure.add_subplot(grid[2, :])
     axis.fill_between(times, 1.1, 1.1 + chunk.va[first:last, 0], step="post", label="VA A")
     axis.fill_between(times, 0, chunk.va[first:last, 1], step="post", label="VA B")
-    axis.vlines(chunk.meta["start_s"] + picks / FRAME_HZ, 0, 2.1, colors="k", linewidth=0.5)
+    axis.vlines(chunk.meta.start_s + picks / FRAME_HZ, 0, 2.1, colors="k", linewidth=0.5)
     axis.set_yticks([0.5, 1.6], ["B", "A"])
     axis.set_xlabel("session time (s)")
     axis.set_xlim(times[0], times[-1])
-    figure.suptitle(f"{chunk.meta['session']} chunk {chunk.meta['chunk_index']}", fontsize=9)
+    figure.suptitle(f"{chunk.meta.session} chunk {chunk.meta.chunk_index}", fontsize=9)
     figure.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(figure)
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapdata.index import SessionIndexError, read_index
-    from vapdata.shards import ShardFormatError, chunk_at
+    from vapdata.index import read_index
+    from vapdata.shards import chunk_at
 
     if args.png and not Path(args.png).resolve().parent.is_dir():
         raise CommandError(f"--png {args.png}: folder {Path(args.png).parent} does not exist; create it first")
-    try:
-        entries = read_index(args.shards)
-    except (FileNotFoundError, SessionIndexError) as error:
-        raise CommandError(str(error)) from None
+    entries = read_index(args.shards)
     if args.session:
         entries = [e for e in entries if e.id == args.session]
         if not entries:
@@ -104,10 +101,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"{args.shards}/{INDEX_NAME} lists no sessions: build some first")
     print(format_summary(entries))
     if args.png:
-        try:
-            chunk = chunk_at(args.shards, entries[0].shards, args.start)
-        except ShardFormatError as error:
-            raise CommandError(str(error)) from None
+        chunk = chunk_at(args.shards, entries[0].shards, args.start)
         draw_contact_sheet(chunk, args.png, args.start, args.seconds, args.faces)
         print(f"contact sheet of {entries[0].id} written to {args.png}")
     return 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from vapdata.cliutil import CommandError, existing_dir, existing_file
+from vapdata.cliutil import existing_dir, existing_file
 from vapdata.fsutil import atomic_write_bytes
 
 
@@ -26,13 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapdata.corpora.manifest import ManifestError
     from vapdata.corpora.scan import format_table, scan
 
-    try:
-        report = scan(args.corpus, args.root, args.manifest, args.va_scheme)
-    except ManifestError as error:
-        raise CommandError(str(error)) from None
+    report = scan(args.corpus, args.root, args.manifest, args.va_scheme)
     print(format_table(report))
     if args.json:
         text = json.dumps(report.to_json(), indent=2, sort_keys=True, ensure_ascii=False)

@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from vapdata.cliutil import CommandError, existing_file, non_negative_int, positive_int
+from vapdata.cliutil import existing_file, non_negative_int, positive_int
 from vapdata.constants import INDEX_NAME, SPLITS_NAME
 
 log = logging.getLogger(__name__)
@@ -39,7 +39,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vapdata.splits import (
-        SplitError,
         file_provenance,
         make_splits,
         sessions_from_index,
@@ -48,18 +47,15 @@ def run(args: argparse.Namespace) -> int:
         write_splits,
     )
 
-    try:
-        if args.scan is not None:
-            sessions = sessions_from_scan(args.scan)
-            source = file_provenance("scan", args.scan)
-            default_dir = args.shards if args.shards.is_dir() else args.scan.parent
-        else:
-            sessions = sessions_from_index(args.shards)
-            source = file_provenance("index", args.shards / INDEX_NAME)
-            default_dir = args.shards
-        splits = make_splits(sessions, args.folds, args.seed, source)
-    except (SplitError, FileNotFoundError) as error:
-        raise CommandError(str(error)) from None
+    if args.scan is not None:
+        sessions = sessions_from_scan(args.scan)
+        source = file_provenance("scan", args.scan)
+        default_dir = args.shards if args.shards.is_dir() else args.scan.parent
+    else:
+        sessions = sessions_from_index(args.shards)
+        source = file_provenance("index", args.shards / INDEX_NAME)
+        default_dir = args.shards
+    splits = make_splits(sessions, args.folds, args.seed, source)
     out = args.out or default_dir / SPLITS_NAME
     write_splits(out, splits)
     for warning in splits["warnings"]:

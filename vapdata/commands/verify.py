@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import CommandError, existing_dir
+from vapdata.cliutil import existing_dir
 from vapdata.constants import INDEX_NAME
 
 
@@ -18,13 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from vapdata.index import SessionIndexError, read_index
+    from vapdata.index import read_index
     from vapdata.verify import never_built, stray_files, unfinished_builds, verify_entry
 
-    try:
-        entries = read_index(args.shards)
-    except (FileNotFoundError, SessionIndexError) as error:
-        raise CommandError(str(error)) from None
+    entries = read_index(args.shards)
     bad = 0
     for entry in tqdm(entries, desc="verify", unit="session", disable=args.no_progress):
         problems = verify_entry(Path(args.shards), entry)

@@ -37,6 +37,7 @@ import yaml
 from vapdata.annotations.nova import ANNOTATION_SUFFIX, parse_annotation_filename
 from vapdata.corpora.checks import session_problems
 from vapdata.corpora.languages import normalise_language
+from vapdata.errors import InputError
 from vapdata.fsutil import read_text
 from vapdata.session import Session, Speaker
 
@@ -45,7 +46,7 @@ MANIFEST_VA_SCHEME = "va"  # annotations key for a manifest's CSV VA file
 _SPEAKER_ORDER = {"a": 0, "0": 0, "b": 1, "1": 1}
 
 
-class ManifestError(ValueError):
+class ManifestError(InputError, ValueError):
     """A manifest that cannot be used; the message names the file, row and fix."""
 
 

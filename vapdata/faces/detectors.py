@@ -22,12 +22,13 @@ from typing import Any
 import cv2
 import numpy as np
 
+from vapdata.errors import ConfigError
 from vapdata.faces.crop import shrink_by
 
 NO_BOXES = np.zeros((0, 5), np.float32)
 
 
-class DetectorError(ValueError):
+class DetectorError(ConfigError):
     """A detector cannot be made: unknown name, bad option, missing model or extra."""
 
 

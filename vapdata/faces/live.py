@@ -7,15 +7,18 @@ gets exactly the crops the shards hold for the same video.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from vapdata.constants import CROP_SIZE
-from vapdata.faces.crop import DEFAULT_CROP, FORMER_CROP
+from vapdata.faces.crop import DEFAULT_CROP
 from vapdata.faces.detectors import FaceDetector
 from vapdata.faces.pipeline import FaceStats, FaceTracker
+
+if TYPE_CHECKING:  # the build imports the face pipeline
+    from vapdata.build.config import BuildConfig
 
 NO_BOX = np.full(4, np.nan, np.float32)
 
@@ -43,19 +46,11 @@ class LiveFaceTracker:
         self.config = self._core.config
 
     @classmethod
-    def from_build_config(cls, build_config: dict, **options: Any) -> LiveFaceTracker:
-        """The tracker a build used: from ``build_config.json`` (whole, or its ``config``).
-
-        Takes its ``detector``, ``detector_options`` and ``crop`` (shards without a crop
-        setting were cut with the former ``head`` framing).
-        """
-        config = build_config.get("config", build_config)
-        return cls(
-            config.get("detector", "haar"),
-            config.get("crop", FORMER_CROP),
-            config.get("detector_options") or None,
-            **options,
-        )
+    def from_build_config(cls, config: BuildConfig, **options: Any) -> LiveFaceTracker:
+        """The tracker a build used: its ``detector``, ``detector_options`` and ``crop``
+        (``build_config.json``'s ``config``; format-1 builds are read with the former
+        ``head`` framing, see vapdata.shards.format1)."""
+        return cls(config.detector, config.crop, config.detector_options or None, **options)
 
     def update(self, frame: np.ndarray) -> tuple[np.ndarray, bool, np.ndarray]:
         """One BGR (H, W, 3) or gray (H, W) uint8 frame -> (crop, present, crop box).

@@ -37,7 +37,7 @@ from vapdata.constants import CROP_SIZE
 from vapdata.faces.crop import DEFAULT_CROP, blank_crop, crop_preset, crop_square, preset_crop_box
 from vapdata.faces.detectors import FaceDetector, make_detector
 from vapdata.faces.track import PrimaryTrack, interpolate_boxes, median_box
-from vapdata.media.video import TimelineStream, iter_timeline_frames
+from vapdata.media.video import TimelineStream
 
 Box = tuple[float, float, float, float]
 
@@ -340,10 +340,10 @@ def crop_video_faces(
 ) -> FaceCropStream:
     """Face crops of a video on its ``fps`` timeline; ``.timeline.stats`` has decode counts.
 
-    ``start_s`` is the file time that becomes t = 0 (see ``iter_timeline_frames``); the
+    ``start_s`` is the file time that becomes t = 0 (see ``TimelineStream``); the
     build passes the video's start time plus its A/V shift.
     """
-    timeline = iter_timeline_frames(path, fps=fps, n_frames=n_frames, gray=True, start_s=start_s)
+    timeline = TimelineStream(path, fps=fps, n_frames=n_frames, gray=True, start_s=start_s)
     stream = iter_face_crops(
         (frame for _, frame in timeline), detector, detector_options, crop_size, **options
     )

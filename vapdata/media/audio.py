@@ -10,6 +10,11 @@ Multi-channel files are mixed down to mono (the mean of the channels) unless a c
 is picked; the mixdown is logged and recorded in :attr:`AudioStats.warnings` (the build
 copies it into the session's warnings), since channels holding different people would
 blend them into one track.
+
+Non-finite samples (NaN, ±inf: only float files hold them, e.g. a damaged export) are
+set to 0 (silence) before mixing and resampling, which would smear one NaN over the
+filter's length and every later level statistic. The first one is logged as a warning
+naming the file and the time; the count is recorded in :attr:`AudioStats.warnings`.
 """
 
 from __future__ import annotations
@@ -89,6 +94,8 @@ class AudioReader:
         self.channel = channel
         self.warnings = self._mixdown_warnings()
         self._stats: AudioStats | None = None
+        self._nonfinite = 0  # samples repaired so far
+        self._first_nonfinite_s: float | None = None
 
     def _mixdown_warnings(self) -> tuple[str, ...]:
         """A warning naming the file and channel count when several channels become one."""
@@ -114,7 +121,8 @@ class AudioReader:
         for block in sf.blocks(
             os.fspath(self.path), blocksize=self.block_frames, dtype="float32", always_2d=True
         ):
-            source = block[:, self.channel] if self.channel is not None else block
+            picked = block[:, self.channel] if self.channel is not None else block
+            source = self._finite(picked, meter.frames)
             meter.add(source)
             mono = np.ascontiguousarray(source if source.ndim == 1 else source.mean(axis=1))
             out = resampler.resample_chunk(mono) if resampler else mono
@@ -124,7 +132,33 @@ class AudioReader:
             tail = resampler.resample_chunk(np.zeros(0, dtype=np.float32), last=True)
             if tail.size:
                 yield tail.astype(np.float32, copy=False)
+        if self._nonfinite:
+            self.warnings += (self._repair_warning(meter.frames),)
         self._stats = meter.stats(self.info, self.warnings)
+
+    def _finite(self, source: np.ndarray, offset: int) -> np.ndarray:
+        """``source`` with NaN/inf set to 0, counting them; ``offset``: its first frame in the file."""
+        clean, bad = repair_nonfinite(source)
+        if bad:
+            if self._first_nonfinite_s is None:  # logged at once: a reader may stop before the end
+                rows_ok = np.isfinite(source).reshape(len(source), -1).all(axis=1)
+                self._first_nonfinite_s = (offset + int(np.argmin(rows_ok))) / self.info.samplerate
+                log.warning(f"{self._name()}: a sample that is not finite (NaN or inf) at "
+                            f"{self._first_nonfinite_s:.3f} s: such samples are set to 0 (silence); "
+                            "the file is damaged there")  # fmt: skip
+            self._nonfinite += bad
+        return clean
+
+    def _repair_warning(self, frames: int) -> str:
+        """The warning recorded for the non-finite samples set to 0, with their count."""
+        total = frames * (1 if self.channel is not None else self.info.channels)
+        return (
+            f"{self._name()}: {self._nonfinite} of {total} samples were not finite (NaN or inf), the "
+            f"first at {self._first_nonfinite_s:.3f} s; set to 0 (silence): the file is damaged there"
+        )
+
+    def _name(self) -> str:
+        return f"{self.path}" if self.channel is None else f"{self.path} (channel {self.channel})"
 
     def _resampler(self) -> soxr.ResampleStream | None:
         if self.info.samplerate == self.sample_rate:
@@ -132,6 +166,15 @@ class AudioReader:
         return soxr.ResampleStream(
             self.info.samplerate, self.sample_rate, 1, dtype="float32", quality=RESAMPLE_QUALITY
         )
+
+
+def repair_nonfinite(samples: np.ndarray) -> tuple[np.ndarray, int]:
+    """``samples`` with NaN and ±inf set to 0 (a copy only when there are any), and their number."""
+    finite = np.isfinite(samples)
+    if finite.all():
+        return samples, 0
+    bad = int(finite.size - np.count_nonzero(finite))
+    return np.where(finite, samples, 0).astype(samples.dtype, copy=False), bad
 
 
 class _LevelMeter:
@@ -142,10 +185,12 @@ class _LevelMeter:
         self.sum_squares = 0.0
         self.clipped = 0
         self.count = 0
+        self.frames = 0  # source frames seen (a frame: one sample of every channel)
 
     def add(self, samples: np.ndarray) -> None:
         if not samples.size:
             return
+        self.frames += len(samples)
         magnitude = np.abs(samples)
         self.peak = max(self.peak, float(magnitude.max()))
         self.sum_squares += float(np.square(samples, dtype=np.float64).sum())

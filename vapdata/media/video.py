@@ -27,8 +27,10 @@ import av
 import cv2
 import numpy as np
 
+from vapdata.errors import InputError
 
-class VideoError(RuntimeError):
+
+class VideoError(InputError, RuntimeError):
     """A video file cannot be opened or decoded (message says which file and why)."""
 
 
@@ -132,6 +134,12 @@ class TimelineStream:
     Frames are read-only uint8 arrays, (H, W) when ``gray`` else (H, W, 3) RGB; a
     repeated frame is the same array object as its first emission. Iterate once;
     ``stats`` holds the counts (final after exhaustion).
+
+    ``n_frames`` forces the output length: the last frame is repeated to pad, decoding
+    stops when enough frames were yielded. Without it, the timeline ends with the slot
+    of the last source frame. ``start_s`` is the file time (seconds) that becomes
+    t = 0: by default the file's start time (``VideoInfo.start_s``); pass 0 to keep a
+    late first frame late, or a shifted value to apply an audio-video offset.
     """
 
     def __init__(
@@ -252,21 +260,3 @@ def gray_array(frame: av.VideoFrame) -> np.ndarray:
     rows = np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height]
     luma = rows[:, : frame.width]
     return luma.copy() if full else cv2.LUT(luma, _LIMITED_TO_FULL)
-
-
-def iter_timeline_frames(
-    path: str | Path,
-    fps: float | Fraction = 25.0,
-    n_frames: int | None = None,
-    gray: bool = True,
-    start_s: float | None = None,
-) -> TimelineStream:
-    """Stream ``(index, frame)`` of ``path`` on a ``fps`` timeline from t = 0.
-
-    ``n_frames`` forces the output length: the last frame is repeated to pad, decoding
-    stops when enough frames were yielded. Without it, the timeline ends with the slot
-    of the last source frame. ``start_s`` is the file time (seconds) that becomes
-    t = 0: by default the file's start time (``VideoInfo.start_s``); pass 0 to keep a
-    late first frame late, or a shifted value to apply an audio-video offset.
-    """
-    return TimelineStream(path, fps=fps, n_frames=n_frames, gray=gray, start_s=start_s)

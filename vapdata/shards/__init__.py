@@ -1,8 +1,10 @@
-"""Shard format v1: chunk layout, sample encoding/decoding, reproducible tar writing, reading.
+"""The shard format: chunk layout, sample encoding/decoding, reproducible tar writing, reading.
 
 The contract is docs/shard-format.md. :mod:`~vapdata.shards.layout` holds the chunk and
 window geometry, :mod:`~vapdata.shards.codecs` the sample encoders and decoders,
-:mod:`~vapdata.shards.tario` the tar shards. The names below are the package's API.
+:mod:`~vapdata.shards.meta` the ``meta.json`` record, :mod:`~vapdata.shards.format1` the
+upgrade of format-1 records, :mod:`~vapdata.shards.tario` the tar shards. The names below
+are the package's API.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from vapdata.shards.tario import (
     chunk_at,
     file_sha256,
     iter_indexed_samples,
+    iter_session_frames,
     iter_shard_chunks,
     iter_shard_samples,
     sample_key,
@@ -48,6 +51,7 @@ __all__ = [
     "file_sha256",
     "iter_indexed_samples",
     "iter_shard_chunks",
+    "iter_session_frames",
     "iter_shard_samples",
     "sample_key",
     "samples_per_frame",

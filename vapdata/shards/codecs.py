@@ -1,4 +1,4 @@
-"""Sample codecs of shard format v2: one chunk <-> one WebDataset sample (member -> bytes).
+"""Sample codecs of the shard format: one chunk <-> one WebDataset sample (member -> bytes).
 
 The contract is docs/shard-format.md. Encoders are deterministic so that tars are
 byte-reproducible: FLAC for audio, H.264 for face crops (fed zero-padded frame buffers,
@@ -12,7 +12,7 @@ import io
 import json
 import platform
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,12 +20,14 @@ import numpy as np
 from vapdata.constants import (
     CROP_SIZE,
     FRAME_HZ,
-    READABLE_SHARD_FORMATS,
     SAMPLE_RATE,
     SHARD_FORMAT_VERSION,
     SPEAKER_KEYS,
 )
+from vapdata.errors import InputError
+from vapdata.records import RecordError
 from vapdata.shards.layout import samples_per_frame
+from vapdata.shards.meta import SampleMeta
 
 MEMBERS_V1 = (
     "audio.flac",
@@ -39,8 +41,11 @@ MEMBERS_V1 = (
 MEMBERS = tuple(sorted((*MEMBERS_V1, "boxes.npy")))
 
 
-class ShardFormatError(ValueError):
+class ShardFormatError(InputError, ValueError):
     """A sample or shard that does not follow docs/shard-format.md (message says what)."""
+
+
+CORRUPT_SHARD_HINT = "the shard is corrupt: `vapdata verify` lists the damaged sessions, rebuild them with --force"
 
 
 @dataclass(frozen=True)
@@ -68,7 +73,7 @@ class ChunkFrames:
     """Where a decoded chunk lies in its session: frames from ``va``, start from ``meta``."""
 
     va: np.ndarray
-    meta: dict
+    meta: SampleMeta
 
     @property
     def n_frames(self) -> int:
@@ -76,7 +81,7 @@ class ChunkFrames:
 
     @property
     def start_frame(self) -> int:
-        return int(self.meta["start_frame"])
+        return self.meta.start_frame
 
 
 @dataclass
@@ -85,7 +90,7 @@ class Chunk(ChunkFrames):
 
     ``audio`` (2, 640 F) float32 in [-1, 1) or int16; ``faces`` (2, F, 112, 112) uint8;
     ``mask`` (F, 2) bool face present; ``va`` (F, 2) uint8; ``va_segments`` per speaker
-    key "a"/"b" in session seconds; ``meta`` the meta.json fields; ``boxes`` (F, 2, 4)
+    key "a"/"b" in session seconds; ``meta`` its meta.json record; ``boxes`` (F, 2, 4)
     float32 crop boxes x0, y0, x1, y1 in source-video pixels, NaN where no face (None in a
     format-1 sample, which has none).
     """
@@ -96,14 +101,13 @@ class Chunk(ChunkFrames):
     mask: np.ndarray
     va: np.ndarray
     va_segments: dict[str, list[list[float]]]
-    meta: dict = field(default_factory=dict)
+    meta: SampleMeta
     boxes: np.ndarray | None = None
 
     def validate(self) -> None:
         """Raise ShardFormatError unless all streams have consistent shapes and types."""
         n = self.n_frames
-        per_frame = samples_per_frame(self.meta.get("sample_rate", SAMPLE_RATE),
-                                      self.meta.get("frame_hz", FRAME_HZ))
+        per_frame = samples_per_frame(self.meta.sample_rate, self.meta.frame_hz)
         expected = {
             "audio": (2, per_frame * n),
             "faces": (2, n, CROP_SIZE, CROP_SIZE),
@@ -116,8 +120,8 @@ class Chunk(ChunkFrames):
                 raise ShardFormatError(f"{self.key}: {name} has shape {actual}, expected {shape}")
         if self.mask.dtype != np.bool_ or self.va.dtype != np.uint8 or self.faces.dtype != np.uint8:
             raise ShardFormatError(f"{self.key}: mask/va/faces must be bool/uint8/uint8")
-        if n != self.meta.get("n_frames"):
-            raise ShardFormatError(f"{self.key}: meta n_frames {self.meta.get('n_frames')} != {n}")
+        if n != self.meta.n_frames:
+            raise ShardFormatError(f"{self.key}: meta n_frames {self.meta.n_frames} != {n}")
         if self.boxes is not None:
             self._validate_boxes()
 
@@ -167,21 +171,30 @@ def decode_audio(data: bytes, dtype: str = "float32") -> np.ndarray:
 
 
 def encode_faces(frames: np.ndarray, codec: FaceCodec = FaceCodec()) -> bytes:
-    """(F, 112, 112) uint8 grey crops -> H.264 in MP4 bytes, byte-deterministic.
+    """(F, 112, 112) uint8 grey crops -> H.264 in MP4 bytes, byte-deterministic."""
+    buffer = io.BytesIO()
+    with FaceVideoWriter(buffer, codec) as writer:
+        writer.write(frames)
+    return buffer.getvalue()
+
+
+class FaceVideoWriter:
+    """Grey crops appended to an H.264 MP4 (a path or a binary buffer) at 25 fps, byte-deterministic.
 
     Even single-threaded, x264's AVX-512 code paths made the output differ from run to
     run (measured with libx264 core 165 in PyAV 18); its other SIMD levels are bit-exact
     with its C code, so AVX-512 is left out of the CPU flags x264 may use.
     """
-    import av
 
-    buffer = io.BytesIO()
-    with av.open(buffer, "w", format="mp4") as container:
-        stream = container.add_stream("libx264", rate=FRAME_HZ)
-        stream.width = stream.height = CROP_SIZE
-        stream.pix_fmt = "gray"
-        stream.codec_context.thread_count = 1
-        stream.options = {
+    def __init__(self, target: Any, codec: FaceCodec = FaceCodec()) -> None:
+        import av
+
+        self.container = av.open(target, "w", format="mp4")
+        self.stream = self.container.add_stream("libx264", rate=FRAME_HZ)
+        self.stream.width = self.stream.height = CROP_SIZE
+        self.stream.pix_fmt = "gray"
+        self.stream.codec_context.thread_count = 1
+        self.stream.options = {
             "crf": str(codec.crf),
             "preset": codec.preset,
             "g": str(codec.gop),
@@ -189,13 +202,29 @@ def encode_faces(frames: np.ndarray, codec: FaceCodec = FaceCodec()) -> bytes:
         }
         cpu_flags = x264_cpu_flags()
         if cpu_flags:
-            stream.options["x264-params"] = f"asm={cpu_flags}"
-        for index, crop in enumerate(frames):
+            self.stream.options["x264-params"] = f"asm={cpu_flags}"
+        self.frames = 0
+
+    def write(self, crops: np.ndarray) -> None:
+        """Append (F, 112, 112) uint8 crops."""
+        import av
+
+        for crop in crops:
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(crop), format="gray")
-            frame.pts = index
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode(None))
-    return buffer.getvalue()
+            frame.pts = self.frames
+            self.container.mux(self.stream.encode(frame))
+            self.frames += 1
+
+    def close(self) -> None:
+        """Flush the encoder and finish the file."""
+        self.container.mux(self.stream.encode(None))
+        self.container.close()
+
+    def __enter__(self) -> FaceVideoWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 # numpy's CPU feature names -> x264's, in x264's order; AVX-512 deliberately absent
@@ -259,7 +288,7 @@ def encode_sample(chunk: Chunk, codec: FaceCodec = FaceCodec()) -> dict[str, byt
         "mask.npy": npy_bytes(chunk.mask.astype(np.bool_)),
         "va.npy": npy_bytes(chunk.va.astype(np.uint8)),
         "va_segments.json": _json_bytes(chunk.va_segments),
-        "meta.json": _json_bytes(chunk.meta),
+        "meta.json": _json_bytes(chunk.meta.to_dict()),
     }
     for speaker, faces in zip(SPEAKER_KEYS, chunk.faces):
         sample[f"faces_{speaker}.mp4"] = encode_faces(faces, codec)
@@ -276,25 +305,20 @@ def decode_sample(sample: dict, audio_dtype: str = "float32") -> Chunk:
     if "meta.json" not in sample:
         raise ShardFormatError(f"sample {key}: missing members ['meta.json']")
     where = f"{sample['__url__']}: {key}" if "__url__" in sample else f"sample {key}"
-    meta = _decoded(sample, "meta.json", json.loads, where)
-    version = meta.get("format_version")
-    if version not in READABLE_SHARD_FORMATS:
-        raise ShardFormatError(
-            f"sample {key}: format_version {version}, this tool reads "
-            f"{', '.join(map(str, READABLE_SHARD_FORMATS))}: rebuild the shards or upgrade vapdata"
-        )
+    meta = decode_meta(sample["meta.json"], where)
+    version = meta.format_version
     missing = [m for m in (MEMBERS if version >= 2 else MEMBERS_V1) if m not in sample]
     if missing:
         raise ShardFormatError(f"sample {key}: missing members {missing}")
     chunk = Chunk(
         key=key,
-        audio=_decoded(sample, "audio.flac", lambda data: decode_audio(data, audio_dtype), where),
-        faces=np.stack([_decoded(sample, f"faces_{s}.mp4", decode_faces, where) for s in SPEAKER_KEYS]),
-        mask=_decoded(sample, "mask.npy", npy_array, where),
-        va=_decoded(sample, "va.npy", npy_array, where),
-        va_segments=_decoded(sample, "va_segments.json", json.loads, where),
+        audio=decoded_member(sample, "audio.flac", lambda data: decode_audio(data, audio_dtype), where),
+        faces=np.stack([decoded_member(sample, f"faces_{s}.mp4", decode_faces, where) for s in SPEAKER_KEYS]),
+        mask=decoded_member(sample, "mask.npy", npy_array, where),
+        va=decoded_member(sample, "va.npy", npy_array, where),
+        va_segments=decoded_member(sample, "va_segments.json", json.loads, where),
         meta=meta,
-        boxes=_decoded(sample, "boxes.npy", npy_array, where) if version >= 2 else None,
+        boxes=decoded_member(sample, "boxes.npy", npy_array, where) if version >= 2 else None,
     )
     try:
         chunk.validate()
@@ -303,20 +327,28 @@ def decode_sample(sample: dict, audio_dtype: str = "float32") -> Chunk:
     return chunk
 
 
+def decode_meta(data: bytes, where: str, hint: str = CORRUPT_SHARD_HINT) -> SampleMeta:
+    """``meta.json`` bytes -> :class:`SampleMeta` (format 1 upgraded); ShardFormatError naming
+    ``where`` (shard and sample) when it is not JSON or not a meta.json of a readable format."""
+    try:
+        meta = decoded_member({"meta.json": data}, "meta.json", json.loads, where, hint)
+        return SampleMeta.from_dict(meta, f"{where}.meta.json")
+    except RecordError as error:
+        raise ShardFormatError(str(error)) from None
+
+
 def npy_array(data: bytes) -> np.ndarray:
     return np.load(io.BytesIO(data), allow_pickle=False)
 
 
-def _decoded(sample: dict, member: str, decode: Callable[[bytes], Any], where: str) -> Any:
+def decoded_member(sample: dict, member: str, decode: Callable[[bytes], Any], where: str,
+                   hint: str = CORRUPT_SHARD_HINT) -> Any:  # fmt: skip
     """``decode(sample[member])``; bytes the decoder cannot read raise ShardFormatError
-    naming the shard, the sample and the member (not the decoder's bare message)."""
+    naming the shard, the sample and the member (not the decoder's bare message) and ``hint``."""
     import av
     import soundfile as sf
 
     try:
         return decode(sample[member])
     except (av.error.FFmpegError, sf.SoundFileError, ValueError, EOFError) as error:
-        raise ShardFormatError(
-            f"{where}.{member}: cannot be decoded ({type(error).__name__}: {error}); the shard "
-            "is corrupt: `vapdata verify` lists the damaged sessions, rebuild them with --force"
-        ) from None
+        raise ShardFormatError(f"{where}.{member}: cannot be decoded ({type(error).__name__}: {error}); {hint}") from None

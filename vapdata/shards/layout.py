@@ -1,4 +1,4 @@
-"""Chunk and window geometry of shard format v1: which frames a chunk holds, which
+"""Chunk and window geometry of the shard format (docs/shard-format.md): which frames a chunk holds, which
 windows it owns.
 
 Every training window (context + future, at a fixed stride) lies inside exactly one chunk,
@@ -14,9 +14,11 @@ from dataclasses import dataclass
 from fractions import Fraction
 
 from vapdata.constants import FRAME_HZ, SAMPLE_RATE
+from vapdata.errors import ConfigError
+from vapdata.records import Record
 
 
-class LayoutError(ValueError):
+class LayoutError(ConfigError):
     """A chunk layout whose windows could not be recovered from its chunks (says why)."""
 
 
@@ -60,7 +62,7 @@ class ChunkSpan:
 
 
 @dataclass(frozen=True)
-class ChunkLayout:
+class ChunkLayout(Record):
     """How a session is cut into chunks so that windows are recoverable.
 
     Window ``j`` starts at ``j * stride_s`` seconds, i.e. at frame
@@ -148,11 +150,3 @@ class ChunkLayout:
             starts.append(start - chunk.start_frame)
             j += 1
         return starts
-
-    def to_json(self) -> dict:
-        return {
-            "chunk_s": self.chunk_s,
-            "window_s": self.window_s,
-            "stride_s": self.stride_s,
-            "frame_hz": self.frame_hz,
-        }

@@ -1,4 +1,4 @@
-"""Tar I/O of shard format v1: reproducible session shards, their names, reading them back.
+"""Tar I/O of the shard format: reproducible session shards, their names, reading them back.
 
 Tars are byte-reproducible: members sorted, fixed mtime/owner/mode. A session's shards
 are written under temporary names and renamed only once the whole session succeeded.
@@ -14,8 +14,8 @@ import tarfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from vapdata.index import ShardInfo, index_path, read_index, read_index_file
 from vapdata.shards.codecs import Chunk, ShardFormatError, decode_sample
 
 DEFAULT_SHARD_BYTES = 256 * 1024 * 1024
@@ -23,6 +23,9 @@ TAR_MTIME = 0  # fixed member mtime: same inputs -> same tar bytes
 TAR_OWNER = "vapdata"
 TAR_MODE = 0o444
 PARTIAL_SUFFIX = ".partial"  # shards being written; never matched by "*.tar"
+if TYPE_CHECKING:  # vapdata.index imports the layout of this package: imported where used
+    from vapdata.index import IndexEntry, ShardInfo
+
 REBUILD_HINT = "the shard is damaged or was replaced: rebuild its session (`vapdata build --force --sessions ID`)"
 
 
@@ -187,52 +190,70 @@ def iter_shard_samples(path: str | os.PathLike) -> Iterator[dict]:
 
 def indexed_shards(shards_dir: str | os.PathLike) -> dict[str, ShardInfo]:
     """Shard name -> its record in the index of ``shards_dir`` ({} without an index)."""
+    from vapdata.index import index_path, read_index_file
+
     path = index_path(shards_dir)
     if not path.is_file():
         return {}
     return {shard.name: shard for entry in read_index_file(path) for shard in entry.shards}
 
 
+@dataclass(frozen=True)
+class ShardListing:
+    """Shard records to check shards against, where they come from and how to mend a mismatch:
+    a shard directory's index by default, or another listing (a feature cache's cache.json)."""
+
+    records: dict[str, ShardInfo]
+    source: str = "the index"
+    hint: str = REBUILD_HINT
+
+
 def iter_checked_samples(
-    path: str | os.PathLike, expected: ShardInfo | None, sha256: bool = False
+    path: str | os.PathLike, expected: ShardInfo | None, sha256: bool = False, listing: ShardListing | None = None
 ) -> Iterator[dict]:
-    """Raw samples of one shard checked against its index record (None: unchecked).
+    """Raw samples of one shard checked against its record (None: unchecked), which the
+    index lists unless ``listing`` says otherwise (its source and hint name them in errors).
 
     The size (and with ``sha256`` the checksum) is compared before anything is read and
     the sample count after the last sample, so a shard truncated or replaced since the
     build raises ShardFormatError naming it instead of giving fewer chunks.
     """
     path = Path(path)
+    source, hint = (listing.source, listing.hint) if listing is not None else ("the index", REBUILD_HINT)
     if expected is not None:
-        _check_shard_file(path, expected, sha256)
+        check_shard_file(path, expected, sha256, listing)
     count = 0
     for sample in iter_shard_samples(path):
         count += 1
         yield sample
     if expected is not None and count != expected.samples:
-        raise ShardFormatError(
-            f"{path}: {count} samples, the index says {expected.samples}; {REBUILD_HINT}"
-        )
+        raise ShardFormatError(f"{path}: {count} samples, {source} says {expected.samples}; {hint}")
 
 
-def _check_shard_file(path: Path, expected: ShardInfo, sha256: bool) -> None:
+def check_shard_file(path: Path, expected: ShardInfo, sha256: bool = False, listing: ShardListing | None = None) -> None:
+    """ShardFormatError naming ``path`` unless it exists with the size (and sha256) of its record."""
+    source, hint = (listing.source, listing.hint) if listing is not None else ("the index", REBUILD_HINT)
     if not path.is_file():
-        raise ShardFormatError(f"{path}: missing, the index lists it; {REBUILD_HINT}")
+        raise ShardFormatError(f"{path}: missing, {source} lists it; {hint}")
     size = path.stat().st_size
     if size != expected.bytes:
-        raise ShardFormatError(f"{path}: {size} bytes, the index says {expected.bytes}; {REBUILD_HINT}")
+        raise ShardFormatError(f"{path}: {size} bytes, {source} says {expected.bytes}; {hint}")
     if sha256 and file_sha256(path) != expected.sha256:
-        raise ShardFormatError(f"{path}: sha256 differs from the index; {REBUILD_HINT}")
+        raise ShardFormatError(f"{path}: sha256 differs from {source}; {hint}")
 
 
-def iter_indexed_samples(paths: Iterable[str | os.PathLike], sha256: bool = False) -> Iterator[dict]:
+def iter_indexed_samples(
+    paths: Iterable[str | os.PathLike], sha256: bool = False, listing: ShardListing | None = None
+) -> Iterator[dict]:
     """Raw samples of several shards, in order, each shard checked against the index of
-    its directory (:func:`iter_checked_samples`; ``sha256`` also compares checksums)."""
+    its directory, or against ``listing`` when given (:func:`iter_checked_samples`;
+    ``sha256`` also compares checksums)."""
     indexes: dict[Path, dict[str, ShardInfo]] = {}
     for path in map(Path, paths):
-        if path.parent not in indexes:
+        if listing is None and path.parent not in indexes:
             indexes[path.parent] = indexed_shards(path.parent)
-        yield from iter_checked_samples(path, indexes[path.parent].get(path.name), sha256)
+        records = listing.records if listing is not None else indexes[path.parent]
+        yield from iter_checked_samples(path, records.get(path.name), sha256, listing)
 
 
 def iter_shard_chunks(
@@ -243,21 +264,39 @@ def iter_shard_chunks(
         yield decode_sample(sample, audio_dtype)
 
 
-def session_shards(shards_dir: str | os.PathLike, session_ids: Sequence[str]) -> list[str]:
-    """Paths of the shards of the given sessions, per the index, in index order.
+def iter_session_frames(
+    paths: Sequence[str | os.PathLike], n_frames: int, audio_dtype: str = "float32"
+) -> Iterator[tuple[Chunk, slice]]:
+    """Each chunk of one session's shards with the slice of its frames that no earlier chunk
+    held (consecutive chunks overlap), so that every frame comes exactly once. A gap between
+    chunks, or a session that does not end at ``n_frames`` (the index's count), is a
+    :class:`ShardFormatError`."""
+    done = 0
+    for chunk in iter_shard_chunks(paths, audio_dtype):
+        if chunk.start_frame > done:
+            raise ShardFormatError(f"{chunk.key}: frames {done}-{chunk.start_frame} are in no chunk; rebuild the session")
+        yield chunk, slice(done - chunk.start_frame, chunk.n_frames)
+        done = max(done, chunk.start_frame + chunk.n_frames)
+    if done != n_frames:
+        raise ShardFormatError(f"{Path(paths[0]).parent}: the shards hold {done} frames, the index says {n_frames}")
+
+
+def session_shards(shards_dir: str | os.PathLike, sessions: Sequence[str | IndexEntry]) -> list[str]:
+    """Paths of the shards of the given sessions, in the given order: index entries, or
+    session ids looked up in the index of ``shards_dir``.
 
     The training loader selects a split or fold this way: ids from splits.json -> shards.
     Unknown ids raise KeyError naming them.
     """
-    by_id = {entry.id: entry for entry in read_index(shards_dir)}
-    unknown = [sid for sid in session_ids if sid not in by_id]
+    from vapdata.index import read_index
+
+    ids = [s for s in sessions if isinstance(s, str)]
+    by_id = {entry.id: entry for entry in read_index(shards_dir)} if ids else {}
+    unknown = [sid for sid in ids if sid not in by_id]
     if unknown:
         raise KeyError(f"sessions not in the index of {shards_dir}: {unknown}")
-    return [
-        os.fspath(Path(shards_dir) / shard.name)
-        for sid in session_ids
-        for shard in by_id[sid].shards
-    ]
+    entries = [by_id[s] if isinstance(s, str) else s for s in sessions]
+    return [os.fspath(Path(shards_dir) / shard.name) for entry in entries for shard in entry.shards]
 
 
 def chunk_at(shards_dir: str | os.PathLike, shards: Sequence[ShardInfo], start_s: float) -> Chunk | None:
@@ -268,7 +307,7 @@ def chunk_at(shards_dir: str | os.PathLike, shards: Sequence[ShardInfo], start_s
     for shard in shards:
         for sample in iter_checked_samples(Path(shards_dir) / shard.name, shard):
             chunk = decode_sample(sample)
-            if chunk.meta["start_s"] <= start_s or best is None:
+            if chunk.meta.start_s <= start_s or best is None:
                 best = chunk
             else:
                 return best

@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from vapdata import __version__
+from vapdata.errors import ConfigError
 from vapdata.fsutil import atomic_write_bytes
 from vapdata.synth.audio import Room, Voice, draw_voice, render_channels
 from vapdata.synth.conversation import Conversation, TurnTakingStyle, generate_conversation
@@ -144,7 +145,7 @@ def _session_record(root: Path, folder: Path, plan: SessionPlan, session: Synthe
     }
 
 
-class SynthError(ValueError):
+class SynthError(ConfigError):
     """A synthetic corpus that cannot be made as asked (the message says which value)."""
 
 

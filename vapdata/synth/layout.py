@@ -1,4 +1,4 @@
-"""Write synthetic sessions in the on-disk layouts of NoXi (../shared/docs/reference.md §9).
+"""Write synthetic sessions in the on-disk layouts of NoXi (docs/corpora.md, "Accepted layouts").
 
 - A (NOVA database): ``NNN_YYYY-MM-DD_City/<role>.audio.wav``, ``<role>.video.mp4``,
   ``voiceactivity.<role>.synth.annotation`` (+ ``~``), ``transcription.<role>.synth.

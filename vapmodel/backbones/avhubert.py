@@ -17,7 +17,8 @@ position embedding keeps only its taps at offsets <= 0 (the kernel is centred, s
 past taps keep their trained relative positions), self-attention is masked (to the last
 ``context_frames`` frames once MM-VAP sets a context limit), and batch-norm always uses
 its running statistics (batch statistics would mix frames across time and samples; see
-``frozen_batchnorm``). Every causal layer also runs incrementally (see :mod:`.streaming`).
+``frozen_batchnorm``). Every causal layer also runs incrementally, its
+stream state passed in explicitly (see :mod:`.streaming`).
 
 Input: 88x88 grayscale mouth crops, see :func:`mouth_rois` for how they are cut from the
 toolkit's face crops.
@@ -44,7 +45,14 @@ from vapmodel.backbones.checkpoints import (
     sub_state_dict,
 )
 from vapmodel.backbones.speed import ChannelsLastMaxPool3d
-from vapmodel.backbones.streaming import cached_attention, with_history
+from vapmodel.backbones.streaming import (
+    Stateful,
+    StepState,
+    cached_attention,
+    run_layer,
+    run_layers,
+    with_history,
+)
 
 # AV-HuBERT's input normalisation, after scaling pixels to [0, 1].
 MOUTH_MEAN = 0.421
@@ -154,7 +162,7 @@ class ResNetTrunk(nn.Module):
         return x.mean(dim=(2, 3))
 
 
-class LipFrontend(nn.Module):
+class LipFrontend(Stateful, nn.Module):
     """Mouth crops (B, T, 88, 88) -> (B, T, 512): 3D conv stem over time, then a 2D ResNet."""
 
     def __init__(self, channels: int, causal: bool) -> None:
@@ -167,14 +175,14 @@ class LipFrontend(nn.Module):
         )
         self.trunk = ResNetTrunk(channels)
 
-    def forward(self, mouths: Tensor) -> Tensor:
+    def forward(self, mouths: Tensor, state: StepState | None = None) -> Tensor:
         batch, frames = mouths.shape[:2]
-        x = self.frontend3D(mouths.unsqueeze(1))  # (B, C, T, H, W)
+        x = run_layers(self.frontend3D, mouths.unsqueeze(1), state)  # (B, C, T, H, W)
         x = x.transpose(1, 2).flatten(0, 1)  # (B*T, C, H, W): the trunk is per frame
         return self.trunk(x).view(batch, frames, -1)
 
 
-class VideoFeatureExtractor(nn.Module):
+class VideoFeatureExtractor(Stateful, nn.Module):
     """fairseq's ``SubModel`` for video: ``resnet`` then ``proj`` (512 -> D)."""
 
     def __init__(self, dims: AVHubertDims, causal: bool) -> None:
@@ -182,14 +190,14 @@ class VideoFeatureExtractor(nn.Module):
         self.resnet = LipFrontend(dims.resnet_channels, causal)
         self.proj = nn.Linear(self.resnet.trunk.out_channels, dims.width)
 
-    def forward(self, mouths: Tensor) -> Tensor:
-        return self.proj(self.resnet(mouths))
+    def forward(self, mouths: Tensor, state: StepState | None = None) -> Tensor:
+        return self.proj(run_layer(self.resnet, mouths, state))
 
 
 # --- transformer (fairseq wav2vec2 TransformerEncoder layout) --------------------------------
 
 
-class ConvPositionalEmbedding(nn.Module):
+class ConvPositionalEmbedding(Stateful, nn.Module):
     """Grouped Conv1d (even kernel, "same" length) with weight norm over dim 2, keyed
     ``weight_g``/``weight_v``/``bias`` like ``nn.utils.weight_norm``.
 
@@ -204,17 +212,17 @@ class ConvPositionalEmbedding(nn.Module):
         self.weight_v = nn.Parameter(torch.randn(width, width // groups, kernel) * (4 / (kernel * width)) ** 0.5)
         self.bias = nn.Parameter(torch.zeros(width))
 
-    def forward(self, x: Tensor) -> Tensor:  # x: (B, D, T)
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:  # x: (B, D, T)
         weight = self.weight_v * (self.weight_g / self.weight_v.norm(dim=(0, 1), keepdim=True))
         half = weight.shape[-1] // 2
         if self.causal:
-            past = with_history(self, x, dim=-1, keep=half, fill=0.0)
+            past = with_history(state, self.state_key, x, dim=-1, keep=half, fill=0.0)
             return F.conv1d(past, weight[..., : half + 1], self.bias, groups=self.groups)
         out = F.conv1d(x, weight, self.bias, padding=half, groups=self.groups)
         return out[..., : x.shape[-1]]  # an even kernel gives one frame too many
 
 
-class SelfAttention(nn.Module):
+class SelfAttention(Stateful, nn.Module):
     """fairseq ``MultiheadAttention`` (self-attention) through its four Linear layers."""
 
     def __init__(self, width: int, heads: int) -> None:
@@ -225,7 +233,8 @@ class SelfAttention(nn.Module):
         self.v_proj = nn.Linear(width, width)
         self.out_proj = nn.Linear(width, width)
 
-    def forward(self, x: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
+    def forward(self, x: Tensor, causal: bool = False, window: int | None = None,
+                state: StepState | None = None) -> Tensor:
         """Full attention, or causal attention to the last ``window`` frames (None: all;
         streaming, over the cached keys and values of the earlier frames too)."""
         def heads(projected: Tensor) -> Tensor:
@@ -233,7 +242,7 @@ class SelfAttention(nn.Module):
 
         q, k, v = heads(self.q_proj(x)), heads(self.k_proj(x)), heads(self.v_proj(x))
         if causal:
-            attended = cached_attention(self, q, k, v, window)
+            attended = cached_attention(state, self.state_key, q, k, v, window)
         else:
             attended = F.scaled_dot_product_attention(q, k, v)
         return self.out_proj(attended.transpose(1, 2).flatten(2))
@@ -250,12 +259,13 @@ class EncoderLayer(nn.Module):
         self.fc2 = nn.Linear(dims.ffn, dims.width)
         self.final_layer_norm = nn.LayerNorm(dims.width)
 
-    def forward(self, x: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
-        x = x + self.self_attn(self.self_attn_layer_norm(x), causal, window)
+    def forward(self, x: Tensor, causal: bool = False, window: int | None = None,
+                state: StepState | None = None) -> Tensor:
+        x = x + self.self_attn(self.self_attn_layer_norm(x), causal, window, state)
         return x + self.fc2(F.gelu(self.fc1(self.final_layer_norm(x))))
 
 
-class TransformerEncoder(nn.Module):
+class TransformerEncoder(Stateful, nn.Module):
     """Position convolution (+ GELU, residual), pre-LN layers, final layer norm."""
 
     def __init__(self, dims: AVHubertDims, causal: bool) -> None:
@@ -268,14 +278,14 @@ class TransformerEncoder(nn.Module):
         self.layers = nn.ModuleList(EncoderLayer(dims) for _ in range(dims.layers))
         self.layer_norm = nn.LayerNorm(dims.width)
 
-    def forward(self, x: Tensor) -> Tensor:  # x: (B, T, D)
-        x = x + self.pos_conv(x.transpose(1, 2)).transpose(1, 2)
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:  # x: (B, T, D)
+        x = x + run_layers(self.pos_conv, x.transpose(1, 2), state).transpose(1, 2)
         for layer in self.layers:
-            x = layer(x, self.causal, self.context_frames)
+            x = layer(x, self.causal, self.context_frames, state)
         return self.layer_norm(x)
 
 
-class AVHubertVisualEncoder(nn.Module):
+class AVHubertVisualEncoder(Stateful, nn.Module):
     """Normalised mouth crops (B, T, 88, 88) -> AV-HuBERT features (B, T, D) at 25 Hz.
 
     ``frozen_batchnorm`` keeps the frontend's batch norms in eval mode (running
@@ -300,13 +310,13 @@ class AVHubertVisualEncoder(nn.Module):
             keep_batchnorm_frozen(self)
         return self
 
-    def forward(self, mouths: Tensor) -> Tensor:
-        return self.encode_frames(self.feature_extractor_video(mouths))
+    def forward(self, mouths: Tensor, state: StepState | None = None) -> Tensor:
+        return self.encode_frames(run_layer(self.feature_extractor_video, mouths, state), state)
 
-    def encode_frames(self, video: Tensor) -> Tensor:
+    def encode_frames(self, video: Tensor, state: StepState | None = None) -> Tensor:
         """:meth:`forward` from the per-frame ``feature_extractor_video`` output (the cacheable frontend)."""
         features = torch.cat([torch.zeros_like(video), video], dim=-1)  # no audio input
-        return self.encoder(self.post_extract_proj(self.layer_norm(features)))
+        return run_layer(self.encoder, self.post_extract_proj(self.layer_norm(features)), state)
 
 
 # --- loading -----------------------------------------------------------------------------

@@ -14,13 +14,18 @@ from torch import Tensor, nn
 
 from vapdata.constants import FRAME_HZ
 
+from .streaming import Stateful, StepState
 
-class Backbone(nn.Module):
+
+class Backbone(Stateful, nn.Module):
     """Per-speaker encoder: ``(audio (B, 640·T), faces (B, T, 112, 112)) -> (B, T, dim)``.
 
     Subclasses implement :meth:`features` (the frozen, deterministic input transform:
-    MFCC, log-mel, mouth crops; safe to cache) and :meth:`encode` (the learnable part).
-    ``causal`` means no output at frame t depends on inputs after frame t.
+    MFCC, log-mel, mouth crops; safe to cache) and :meth:`encode` (the learnable part), or,
+    with a frontend split, :meth:`trunk_features`, :meth:`frontend_features`,
+    :meth:`frontend` and :meth:`trunk`. ``causal`` means no output at frame t depends on
+    inputs after frame t. Every computing method takes the step's stream state
+    (:class:`~.streaming.StepState`; ``None`` offline, which is the same as an empty state).
     """
 
     dim: int = 256
@@ -48,25 +53,36 @@ class Backbone(nn.Module):
     frontend_lead_frames: int = 0
     frontend_modules: tuple[str, ...] = ()
 
-    def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
-        """Input features for :meth:`encode` from raw audio and faces (no learnable weights)."""
+    def features(self, audio: Tensor, faces: Tensor, state: StepState | None = None) -> dict[str, Tensor]:
+        """Input features for :meth:`encode` from raw audio and faces (no learnable weights);
+        with a frontend split, :meth:`trunk_features` and :meth:`frontend_features` together."""
+        if not self.frontend_inputs:
+            raise NotImplementedError
+        return {**self.trunk_features(audio, faces.shape[1], state), **self.frontend_features(faces)}
+
+    def trunk_features(self, audio: Tensor, n_frames: int, state: StepState | None = None) -> dict[str, Tensor]:
+        """The features the trunk reads besides the frontend outputs, from audio (B, 640·T)."""
         raise NotImplementedError
 
-    def encode(self, **features: Tensor) -> Tensor:
+    def frontend_features(self, faces: Tensor) -> dict[str, Tensor]:
+        """The frontend's ``frontend_inputs`` (time on axis 1) from faces (B, T, 112, 112)."""
+        raise NotImplementedError
+
+    def encode(self, state: StepState | None = None, **features: Tensor) -> Tensor:
         """Embeddings (B, T, dim) from the output of :meth:`features`."""
         raise NotImplementedError
 
-    def frontend(self, **inputs: Tensor) -> dict[str, Tensor]:
+    def frontend(self, state: StepState | None = None, **inputs: Tensor) -> dict[str, Tensor]:
         """Per-frame outputs (B, T, C) of the pretrained frontend from its ``frontend_inputs``."""
         raise NotImplementedError
 
-    def trunk(self, **features: Tensor) -> Tensor:
-        """Embeddings (B, T, dim) from the other features plus the :meth:`frontend` outputs;
+    def trunk(self, state: StepState | None = None, **features: Tensor) -> Tensor:
+        """Embeddings (B, T, dim) from the trunk features plus the :meth:`frontend` outputs;
         ``encode(**f) == trunk(**rest, **frontend(**inputs))``."""
         raise NotImplementedError
 
-    def forward(self, audio: Tensor, faces: Tensor) -> Tensor:
-        return self.encode(**self.features(audio, faces))
+    def forward(self, audio: Tensor, faces: Tensor, state: StepState | None = None) -> Tensor:
+        return self.encode(**self.features(audio, faces, state), state=state)
 
     def conv_batchnorm_pairs(self) -> Iterator[tuple[str, str]]:
         """(convolution, BatchNorm applied right to its output) sub-module names, which

@@ -15,8 +15,9 @@ unchanged) and switch between the official behaviour (``causal=False``) and a ca
   a global average pool over time (e.g. squeeze-excitation).
 - :func:`causal_attention_mask`: the mask that stops attention from looking ahead.
 
-Every layer here that looks at the past goes through :mod:`.streaming`, so it also runs
-one frame at a time inside an active :class:`~.streaming.StreamState`.
+Every layer here that looks at the past goes through :mod:`.streaming`: its forward takes
+the step's :class:`~.streaming.StepState` (``state=None`` offline), so it also runs a few
+frames at a time with the stream's state passed in explicitly.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .streaming import (
-    active_stream,
+    Stateful,
+    StepState,
     attention_mask,
     cumulative_mean,
     pad_time,
@@ -65,17 +67,18 @@ def causal_padding(kernel_size: int, stride: int = 1, dilation: int = 1) -> tupl
     return left, span - left
 
 
-class CausalConvMixin:
+class CausalConvMixin(Stateful):
     """Mixin for ``nn.ConvNd``: pad the time axis causally when ``self.causal`` is set.
 
-    The base of the three causal convolutions (``isinstance`` checks use it).
+    The base of the three causal convolutions (``isinstance`` checks use it). Its stream
+    state is its input's last ``left padding`` frames (a fixed-shape tail, zeros at the start).
     """
 
     causal: bool
     time_dim: int
 
-    def forward(self, x: Tensor) -> Tensor:
-        """Offline: pad time causally. Streaming: the last inputs of the earlier calls come
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:
+        """Offline: pad time causally. Streaming: the last inputs of the earlier steps come
         first instead of the left padding (the new frames must fill whole stride blocks)."""
         if not self.causal:
             return super().forward(x)  # type: ignore[misc]
@@ -85,11 +88,11 @@ class CausalConvMixin:
         left, right = causal_padding(
             self.kernel_size[time_axis], self.stride[time_axis], self.dilation[time_axis]
         )
-        if active_stream() is not None:
+        if state is not None:
             if x.shape[time_dim] % self.stride[time_axis]:
                 raise ValueError(f"a stream step must give whole stride blocks of {self.stride[time_axis]} frames")
             right = 0
-        x = with_history(self, x, time_dim, keep=left, fill=0.0)
+        x = with_history(state, self.state_key, x, time_dim, keep=left, fill=0.0)
         pads: list[int] = []
         for axis in reversed(range(n_spatial)):
             pads += [0, right] if axis == time_axis else [self.padding[axis], self.padding[axis]]
@@ -136,7 +139,7 @@ class CausalConv3d(CausalConvMixin, nn.Conv3d):
         self.time_dim = time_dim
 
 
-class GlobalLayerNorm(nn.Module):
+class GlobalLayerNorm(Stateful, nn.Module):
     """Layer norm over channels and time of (B, C, T), affine per channel (Conv-TasNet gLN).
 
     Parameters ``gamma``/``beta`` of shape (1, C, 1) as in Conv-TasNet and TalkNet.
@@ -156,11 +159,11 @@ class GlobalLayerNorm(nn.Module):
         self.rate = rate
         self.context_frames: int | None = None
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:
         if self.causal:
             window = None if self.context_frames is None else self.context_frames * self.rate
             moments = torch.cat([x.mean(dim=1, keepdim=True), x.pow(2).mean(dim=1, keepdim=True)], dim=1)
-            mean, mean_sq = windowed_mean(self, moments, window).split(1, dim=1)
+            mean, mean_sq = windowed_mean(state, self.state_key, moments, window).split(1, dim=1)
             var = (mean_sq - mean.pow(2)).clamp_min(0.0)
         else:
             mean = x.mean(dim=(1, 2), keepdim=True)

@@ -27,6 +27,12 @@ import pickle
 import pickletools
 import types
 import zipfile
+
+# The Python 2 -> 3 names of pickled globals (``__builtin__`` -> ``builtins``, ...) that
+# unpicklers resolve: no public module exposes these tables, and pickle applies them only
+# inside Unpickler.find_class, which also imports the module, the very thing a scan before
+# unpickling must not do. They have not changed since Python 3.0, and a stale entry could
+# only get a file refused (torch's weights_only unpickler still checks every global).
 from _compat_pickle import IMPORT_MAPPING, NAME_MAPPING
 from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
@@ -37,6 +43,8 @@ from typing import IO, Any
 
 import torch
 from torch import Tensor, nn
+
+from vapdata.errors import InputError
 
 __all__ = [
     "CheckpointError",
@@ -56,7 +64,7 @@ PYTORCH_BLOCKED_MODULES = ("os", "posix", "nt", "sys")
 _TORCHSCRIPT_ALLOWED: ContextVar[bool] = ContextVar("torchscript_allowed", default=False)
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError, ValueError):
     """A checkpoint cannot be read, or does not fit the module it is loaded into (the message says why)."""
 
 

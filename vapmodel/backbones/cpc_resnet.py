@@ -15,7 +15,8 @@ Two deliberate changes from the originals, both weight-compatible:
   last ``cpc_window`` frames only (128 frames = 1.28 s, the window CPC was trained on), so
   what a frame sees does not depend on where its window or stream started.
 
-Every causal layer runs incrementally too (see :mod:`.streaming`); the fusion's attention
+Every causal layer runs incrementally too, its stream state passed in explicitly (see
+:mod:`.streaming`); the fusion's attention
 sees the last ``context_frames`` video frames once MM-VAP sets a context limit.
 """
 
@@ -33,7 +34,14 @@ from vapdata.constants import SAMPLES_PER_FRAME
 from vapmodel.backbones.base import Backbone
 from vapmodel.backbones.causal import CausalConv1d, CausalConv3d, set_causal
 from vapmodel.backbones.checkpoints import load_checkpoint, load_state_dict_strict, state_dict_of
-from vapmodel.backbones.streaming import multihead_attention, with_history
+from vapmodel.backbones.streaming import (
+    Stateful,
+    StepState,
+    multihead_attention,
+    run_layer,
+    run_layers,
+    with_history,
+)
 
 CPC_DOWNSAMPLING = 160  # audio samples per CPC frame (100 Hz at 16 kHz)
 CPC_FRAMES_PER_VIDEO_FRAME = SAMPLES_PER_FRAME // CPC_DOWNSAMPLING  # 4
@@ -89,7 +97,7 @@ class ChannelNorm(nn.Module):
         return (x - mean) * torch.rsqrt(var + self.eps) * self.weight + self.bias
 
 
-class CPCEncoder(nn.Module):
+class CPCEncoder(Stateful, nn.Module):
     """Five strided convolutions, each followed by channel norm and ReLU (160x downsampling)."""
 
     LAYERS = ((10, 5, 3), (8, 4, 2), (4, 2, 1), (4, 2, 1), (4, 2, 1))  # kernel, stride, pad
@@ -101,14 +109,14 @@ class CPCEncoder(nn.Module):
             setattr(self, f"conv{i}", CausalConv1d(cin, hidden, kernel, stride=stride, padding=pad))
             setattr(self, f"batchNorm{i}", ChannelNorm(hidden))
 
-    def forward(self, audio: Tensor) -> Tensor:  # (B, 1, S) -> (B, C, S / 160)
+    def forward(self, audio: Tensor, state: StepState | None = None) -> Tensor:  # (B, 1, S) -> (B, C, S / 160)
         x = audio
         for i in range(len(self.LAYERS)):
-            x = F.relu(getattr(self, f"batchNorm{i}")(getattr(self, f"conv{i}")(x)))
+            x = F.relu(getattr(self, f"batchNorm{i}")(run_layer(getattr(self, f"conv{i}"), x, state)))
         return x
 
 
-class CPCContext(nn.Module):
+class CPCContext(Stateful, nn.Module):
     """CPC's autoregressive context network (forward GRU or LSTM), key ``baseNet``.
 
     Non-causal (official): one run over the whole sequence. Causal: output t is the run from
@@ -127,12 +135,12 @@ class CPCContext(nn.Module):
         self.window = window
         self.causal = True
 
-    def forward(self, x: Tensor) -> Tensor:  # (B, L, C) -> (B, L, context)
-        return self._windowed(x) if self.causal else self.baseNet(x)[0]
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:  # (B, L, C) -> (B, L, context)
+        return self._windowed(x, state) if self.causal else self.baseNet(x)[0]
 
-    def _windowed(self, x: Tensor) -> Tensor:
+    def _windowed(self, x: Tensor, state: StepState | None) -> Tensor:
         window = self.window
-        joined = with_history(self, x, dim=1, keep=window - 1)
+        joined = with_history(state, self.state_key, x, dim=1, keep=window - 1)
         first = joined.shape[1] - x.shape[1]  # where the new frames start
         # Frames less than a window from the start of the sequence: one run from frame 0.
         n_short = max(0, min(joined.shape[1], window - 1) - first)
@@ -147,7 +155,7 @@ class CPCContext(nn.Module):
         return torch.cat(parts, dim=1)
 
 
-class CPC(nn.Module):
+class CPC(Stateful, nn.Module):
     """CPC model with the CPC_audio names: ``gEncoder`` (conv encoder), ``gAR`` (context)."""
 
     def __init__(self, config: CPCResNetConfig) -> None:
@@ -156,15 +164,15 @@ class CPC(nn.Module):
         self.gAR = CPCContext(config.cpc_hidden, config.cpc_context, config.cpc_layers, config.cpc_rnn,
                               config.cpc_window)
 
-    def forward(self, audio: Tensor) -> Tensor:  # (B, S) -> (B, S / 160, context)
-        encoded = self.gEncoder(audio.unsqueeze(1)).transpose(1, 2)
-        return self.gAR(encoded)
+    def forward(self, audio: Tensor, state: StepState | None = None) -> Tensor:  # (B, S) -> (B, S / 160, context)
+        encoded = run_layer(self.gEncoder, audio.unsqueeze(1), state).transpose(1, 2)
+        return run_layer(self.gAR, encoded, state)
 
 
 # --- 3D ResNet-18 (torchvision r3d_18 layout) --------------------------------------------
 
 
-class BasicBlock3d(nn.Module):
+class BasicBlock3d(Stateful, nn.Module):
     """r3d_18 basic block: conv1 (conv-BN-ReLU), conv2 (conv-BN), residual, ReLU."""
 
     def __init__(self, cin: int, cout: int, spatial_stride: int) -> None:
@@ -181,12 +189,12 @@ class BasicBlock3d(nn.Module):
                 nn.Conv3d(cin, cout, 1, stride=stride, bias=False), nn.BatchNorm3d(cout)
             )
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:
         residual = x if self.downsample is None else self.downsample(x)
-        return self.relu(self.conv2(self.conv1(x)) + residual)
+        return self.relu(run_layers(self.conv2, run_layers(self.conv1, x, state), state) + residual)
 
 
-class R3D18(nn.Module):
+class R3D18(Stateful, nn.Module):
     """3D ResNet-18 with torchvision's r3d_18 parameter names; one 512-d vector per frame."""
 
     def __init__(self, widths: tuple[int, int, int, int] = (64, 128, 256, 512)) -> None:
@@ -205,17 +213,17 @@ class R3D18(nn.Module):
         self.fc = nn.Linear(widths[-1], 400)  # Kinetics head: kept for strict loading, unused
         self.out_dim = widths[-1]
 
-    def forward(self, clip: Tensor) -> Tensor:  # (B, 3, T, H, W) -> (B, T, C)
-        x = self.stem(clip)
+    def forward(self, clip: Tensor, state: StepState | None = None) -> Tensor:  # (B, 3, T, H, W) -> (B, T, C)
+        x = run_layers(self.stem, clip, state)
         for i in range(1, 5):
-            x = getattr(self, f"layer{i}")(x)
+            x = run_layers(getattr(self, f"layer{i}"), x, state)
         return x.mean(dim=(3, 4)).transpose(1, 2)
 
 
 # --- fusion and the backbone --------------------------------------------------------------
 
 
-class CrossAttentionFusion(nn.Module):
+class CrossAttentionFusion(Stateful, nn.Module):
     """Audio queries attend to past-and-present video frames; post-LN residual + FFN."""
 
     def __init__(self, dim: int, heads: int, dropout: float) -> None:
@@ -227,9 +235,9 @@ class CrossAttentionFusion(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.context_frames: int | None = None
 
-    def forward(self, audio: Tensor, video: Tensor, causal: bool) -> Tensor:
+    def forward(self, audio: Tensor, video: Tensor, causal: bool, state: StepState | None = None) -> Tensor:
         if causal:
-            attended = multihead_attention(self.attn, audio, video, self.context_frames)
+            attended = multihead_attention(self.attn, audio, video, self.context_frames, state, self.state_key)
         else:
             attended = self.attn(audio, video, video, need_weights=False)[0]
         x = self.norm1(audio + self.dropout(attended))
@@ -289,23 +297,23 @@ class CPCResNet(Backbone):
             load_state_dict_strict(model.resnet, state_dict_of(load_checkpoint(r3d_path)), source=str(r3d_path))
         return model
 
-    def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
+    def features(self, audio: Tensor, faces: Tensor, state: StepState | None = None) -> dict[str, Tensor]:
         """Raw audio (B, S) and Kinetics-normalised 3-channel clips (B, 3, T, H, W)."""
         clip = (faces.float() / 255.0).unsqueeze(1).expand(-1, 3, -1, -1, -1)
         return {"audio": audio.float(), "clip": (clip - self.face_mean) / self.face_std}
 
-    def encode(self, audio: Tensor, clip: Tensor) -> Tensor:
+    def encode(self, audio: Tensor, clip: Tensor, state: StepState | None = None) -> Tensor:
         frames = clip.shape[2]
         if audio.shape[1] != frames * SAMPLES_PER_FRAME:
             raise ValueError(
                 f"audio has {audio.shape[1]} samples for {frames} video frames; "
                 f"expected {frames * SAMPLES_PER_FRAME} ({SAMPLES_PER_FRAME} per frame)"
             )
-        cpc = self.cpc(audio)  # (B, 4T, C) at 100 Hz
+        cpc = run_layer(self.cpc, audio, state)  # (B, 4T, C) at 100 Hz
         audio_frames = cpc.reshape(cpc.shape[0], frames, -1)  # 4 CPC frames per video frame
         a = self.audio_proj(audio_frames)
-        v = self.video_proj(self.resnet(clip))
-        return self.fusion(a, v, self.causal)
+        v = self.video_proj(run_layer(self.resnet, clip, state))
+        return self.fusion(a, v, self.causal, state)
 
 
 def read_cpc_checkpoint(path: str | Path) -> tuple[dict, dict[str, Tensor]]:

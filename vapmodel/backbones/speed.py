@@ -6,22 +6,20 @@
 - :func:`fold_batchnorms`: folds eval-mode BatchNorms into the convolutions right before
   them (inference only: the BatchNorm modules become ``nn.Identity``), one pass less
   over each feature map.
-- :func:`prepack_convolutions`: replaces the plain ``nn.Conv2d`` layers of a CPU float32
-  module by :class:`PrepackedConv2d` (inference only), whose weight is reordered once
-  into oneDNN's blocked layout instead of at every call: 25–40 % less time for the
-  visual ResNet-18's convolutions of one frame on one thread.
+
+The convolutions' own speed on a CPU is the exported engines' job (:mod:`vapmodel.engine`:
+the visual frontend through ONNX Runtime, fp32 or int8), not torch-private kernels.
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Iterable
 
 import torch
 from torch import Tensor, nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-__all__ = ["ChannelsLastMaxPool3d", "PrepackedConv2d", "fold_batchnorms", "prepack_convolutions"]
+__all__ = ["ChannelsLastMaxPool3d", "fold_batchnorms"]
 
 
 class ChannelsLastMaxPool3d(nn.MaxPool3d):
@@ -41,56 +39,6 @@ def fold_batchnorms(module: nn.Module, pairs: Iterable[tuple[str, str]]) -> None
             raise ValueError(f"{conv_name} / {norm_name}: fold BatchNorms in eval mode only")
         _replace(module, conv_name, fuse_conv_bn_eval(conv, norm).requires_grad_(False))
         _replace(module, norm_name, nn.Identity())
-
-
-class PrepackedConv2d(nn.Module):
-    """Inference-only ``nn.Conv2d`` on CPU with its weight reordered once for oneDNN; the
-    output is channels-last (the layout the next such convolution is fastest with). The
-    packed weight is an opaque oneDNN tensor: the module cannot be deep-copied or saved
-    (prepare another copy from the original model instead)."""
-
-    def __init__(self, conv: nn.Conv2d) -> None:
-        super().__init__()
-        self.geometry = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
-        weight = conv.weight.detach()
-        # the input size is only a hint for the layout; any batch and picture size runs
-        self.packed = torch.ops.mkldnn._reorder_convolution_weight(weight, *self.geometry, [1, conv.in_channels, 1, 1])
-        self.bias = None if conv.bias is None else conv.bias.detach()
-
-    def forward(self, x: Tensor) -> Tensor:
-        return torch.ops.mkldnn._convolution_pointwise(x, self.packed, self.bias, *self.geometry, "none", [], "")
-
-
-def prepack_convolutions(module: nn.Module) -> None:
-    """Replace every plain zero-padded ``nn.Conv2d`` under ``module`` by a :class:`PrepackedConv2d`,
-    in place, when it runs on a CPU in float32 with oneDNN (else leave it)."""
-    if not prepacking_works():
-        return
-    for name, conv in list(module.named_modules()):
-        if type(conv) is nn.Conv2d and _prepackable(conv):
-            _replace(module, name, PrepackedConv2d(conv))
-
-
-@functools.cache
-def prepacking_works() -> bool:
-    """Whether this torch build has oneDNN and its (private) prepacked-convolution ops
-    behave as :class:`PrepackedConv2d` expects: checked once on a small convolution, so a
-    torch release that changes or drops them falls back to plain ``nn.Conv2d``."""
-    if not torch.backends.mkldnn.is_available():
-        return False
-    conv = nn.Conv2d(3, 4, 3, stride=2, padding=1).eval()
-    x = torch.randn(2, 3, 9, 11)
-    try:
-        with torch.no_grad():
-            return bool(torch.allclose(PrepackedConv2d(conv)(x), conv(x), atol=1e-5))
-    except (RuntimeError, AttributeError, TypeError):
-        return False
-
-
-def _prepackable(conv: nn.Conv2d) -> bool:
-    weight = conv.weight
-    return (weight.device.type == "cpu" and weight.dtype == torch.float32 and conv.padding_mode == "zeros"
-            and not isinstance(conv.padding, str))
 
 
 def _replace(module: nn.Module, name: str, new: nn.Module) -> None:

@@ -1,28 +1,37 @@
-"""Stream state and the bounded-context primitives that work both offline and incrementally.
+"""Explicit stream state and the bounded-context primitives that work offline and incrementally.
 
 A causal layer that looks at the past (a temporal convolution, a windowed statistic, an
-attention) needs, when fed one frame at a time, what it saw of the earlier frames: the
-last inputs of a convolution, the last values of a statistic, the cached keys and values
-of an attention. Every such layer goes through :func:`with_history`, which
+attention) needs, when fed a few frames at a time, what it saw of the earlier frames: the
+last inputs of a convolution, the last values of a statistic, the keys and values of an
+attention. A stream's memory is a plain :data:`State`, a ``dict[str, Tensor]`` keyed by
+the layers' names (:func:`name_state_layers`), passed into a step and returned by it:
 
-- offline (no stream active) gives the layer's input as the whole-sequence computation
-  needs it (with the causal zero padding in front where asked), and
-- while a :class:`StreamState` is active (``with state.active(): ...``) puts in front of
-  the new frames the ones remembered from the stream's earlier calls, and remembers the
-  last ``keep`` of them for the next call.
+    outputs, state = model.step(audio, faces, state)        # state = {} at the stream's start
 
-So one forward code path serves training windows, a whole session and a live stream, and
-a stream's memory is bounded by what the layers keep (the context limit). The state
-lives in the :class:`StreamState` object, never in the modules: several streams can run
-over one model, from several threads (a :class:`~contextvars.ContextVar` holds the active
-state per thread).
+Inside the step a :class:`StepState` carries it down to the layers: each reads its entry
+from the state passed in and writes its new entry into the step's result, so a step is a
+pure function of (inputs, state): the state passed in is never changed. Every such layer
+goes through :func:`with_history`, which puts the remembered frames in front of the new
+ones. Offline (``state=None``, training windows and whole sessions) the same function gives
+what an empty state gives, so one forward code path serves training, a whole session and
+a live stream.
+
+Two kinds of entries, both bounded by the context limit:
+
+- *padded tails* (``fill`` given: causal convolutions, the MFCC / log-mel framing tail):
+  exactly ``keep`` frames from the first step on (the causal zero padding at the start),
+  so their shapes are fixed and zeros of that shape are the same as no entry;
+- *windowed histories* (KV caches, windowed-statistic buffers, CPC's recurrent window):
+  grow to ``keep`` frames over the first steps, then stay at ``keep``. A KV cache's entry
+  is a view of a buffer with room for more frames, which the next step fills in place
+  behind the view (so the views handed out never change; a second step from the same
+  state copies instead).
 """
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Iterator
-from contextlib import contextmanager
-from contextvars import ContextVar
+import threading
+from collections.abc import Mapping
 from functools import lru_cache
 
 import torch
@@ -30,117 +39,123 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
-    "StreamState",
-    "active_stream",
+    "State",
+    "Stateful",
+    "StepState",
     "attention_mask",
     "cached_attention",
     "cumulative_mean",
     "multihead_attention",
+    "name_state_layers",
     "pad_time",
+    "run_layer",
+    "run_layers",
     "running_max",
     "set_context_frames",
+    "state_nbytes",
     "windowed_max",
     "windowed_mean",
     "with_history",
 ]
 
-_ACTIVE: ContextVar[StreamState | None] = ContextVar("vapmodel_stream_state", default=None)
+State = dict[str, Tensor]  # one stream's memory: layer name (+ suffix) -> tensor
 
 
-class _History:
-    """The last frames of one layer's input along one axis, in a preallocated tensor.
+class Stateful:
+    """Mixin of a module whose forward takes the step's :class:`StepState` (``state=None``
+    offline); ``state_key`` is its name in the state (set by :func:`name_state_layers`)."""
 
-    Appending writes the new frames after the kept ones and returns a view of both (no
-    copy of the past); the kept frames move to the front only when the tensor is full
-    (every quarter of ``keep`` frames), so an append costs O(new frames) on average and the
-    tensor holds at most 1.25 × ``keep`` frames plus one step.
-    """
-
-    def __init__(self, start: Tensor, dim: int) -> None:
-        self.dim = dim
-        self.storage = start
-        self.begin, self.end = 0, start.shape[dim]
-
-    def append(self, x: Tensor, keep: int) -> Tensor:
-        n_new, length = x.shape[self.dim], self.end - self.begin
-        if self.end + n_new > self.storage.shape[self.dim]:
-            kept = self.storage.narrow(self.dim, self.begin, length)
-            shape = list(x.shape)
-            # room for a quarter of the kept frames more: they move every keep / 4 frames
-            shape[self.dim] = max(keep + n_new + max(n_new, keep // 4), self.storage.shape[self.dim])
-            storage = x.new_empty(shape)
-            storage.narrow(self.dim, 0, length).copy_(kept)
-            self.storage, self.begin, self.end = storage, 0, length
-        self.storage.narrow(self.dim, self.end, n_new).copy_(x)
-        self.end += n_new
-        joined = self.storage.narrow(self.dim, self.begin, self.end - self.begin)
-        self.begin = max(self.begin, self.end - keep)
-        return joined
-
-    def nbytes(self) -> int:
-        return self.storage.numel() * self.storage.element_size()
+    state_key: str = ""
 
 
-class StreamState:
-    """What every stateful layer remembers of one stream, keyed by the layer."""
-
-    def __init__(self) -> None:
-        self._memory: dict[Hashable, _History] = {}
-
-    @contextmanager
-    def active(self) -> Iterator[StreamState]:
-        """Run the model incrementally on this stream inside the ``with`` block."""
-        token = _ACTIVE.set(self)
-        try:
-            yield self
-        finally:
-            _ACTIVE.reset(token)
-
-    def history(self, key: Hashable) -> _History | None:
-        """The history kept under ``key`` (None before the layer's first step)."""
-        return self._memory.get(key)
-
-    def start_history(self, key: Hashable, history: _History) -> _History:
-        self._memory[key] = history
-        return history
-
-    def clear(self) -> None:
-        self._memory.clear()
-
-    def nbytes(self) -> int:
-        """Bytes held by the stream's buffers (bounded by the context limit)."""
-        return sum(history.nbytes() for history in self._memory.values())
+def name_state_layers(root: nn.Module, prefix: str = "") -> None:
+    """Name every :class:`Stateful` module under ``root`` after its path (``prefix.path``)."""
+    for name, module in root.named_modules():
+        if isinstance(module, Stateful):
+            module.state_key = ".".join(part for part in (prefix, name) if part) or type(module).__name__
 
 
-def active_stream() -> StreamState | None:
-    """The stream being run in this thread, or None offline."""
-    return _ACTIVE.get()
+class StepState:
+    """One step's view of a stream: the :data:`State` passed in (read only) and the entries
+    the step writes (:meth:`result` merges them into a new state)."""
+
+    def __init__(self, state: Mapping[str, Tensor] | None = None) -> None:
+        self.before: Mapping[str, Tensor] = state or {}
+        self.after: State = {}
+
+    def get(self, key: str) -> Tensor | None:
+        return self.before.get(key)
+
+    def put(self, key: str, value: Tensor) -> None:
+        if key in self.after:
+            raise ValueError(f"stream state {key!r} written twice in one step: name the layers "
+                             "(name_state_layers) so that every stateful layer has its own key")
+        self.after[key] = value
+
+    def result(self) -> State:
+        """The stream's state after this step (a new dict; the one passed in is unchanged)."""
+        return {**self.before, **self.after}
 
 
-def with_history(key: Hashable, x: Tensor, dim: int, keep: int | None, fill: float | None = None) -> Tensor:
-    """``x`` along ``dim`` preceded by its past: up to ``keep`` earlier frames.
+def state_nbytes(state: Mapping[str, Tensor]) -> int:
+    """Bytes of a stream state's tensors (the frames it holds; the buffers behind its KV
+    caches have room for a quarter more, at least 16 frames, not counted here)."""
+    return sum(value.numel() * value.element_size() for value in state.values())
 
-    Offline: with ``fill``, ``keep`` frames of ``fill`` (a causal zero padding); without,
-    nothing (the sequence starts here). Streaming: the last ``keep`` frames of the earlier
-    calls (at the stream's start: ``fill`` frames as offline, or none), and the last
-    ``keep`` frames of the result are remembered for the next call. ``keep=None`` means
+
+def run_layer(module: nn.Module, x: Tensor, state: StepState | None) -> Tensor:
+    """``module(x)``, with the step's state for a :class:`Stateful` module."""
+    if state is None or not isinstance(module, Stateful):
+        return module(x)
+    return module(x, state)
+
+
+def run_layers(modules: nn.Module, x: Tensor, state: StepState | None) -> Tensor:
+    """An ``nn.Sequential``'s layers in turn, passing the step's state to those that keep one."""
+    for module in modules:
+        x = run_layer(module, x, state)
+    return x
+
+
+def with_history(
+    state: StepState | None, key: str, x: Tensor, dim: int, keep: int | None, fill: float | None = None,
+    spare: int = 0,
+) -> Tensor:
+    """``x`` along ``dim`` preceded by up to ``keep`` earlier frames of the stream.
+
+    ``state`` None (offline) behaves as an empty state: with ``fill``, ``keep`` frames of
+    ``fill`` (a causal padding), without, nothing (the sequence starts here). With a state,
+    the frames kept under ``key`` come first, and the last ``keep`` frames of the result are
+    written back (with ``fill`` always exactly ``keep`` frames). ``keep=None`` means
     unbounded: fine offline, refused for a stream (its memory would grow without limit).
+
+    ``spare`` (a windowed history whose reader takes strided tensors, such as a KV cache):
+    the history lives in a buffer of ``keep + spare`` frames, and a step writes its frames
+    into the room behind it instead of copying the whole history (:class:`_Room`); the
+    result and the entry are views of that buffer.
     """
     dim = dim % x.dim()
-    state = active_stream()
     if state is None:
         if fill is None or not keep:
             return x
         return pad_time(x, keep, dim=dim, value=fill)
     if keep is None:
-        raise ValueError(f"{_describe(key)} has no context limit: set one before streaming")
+        raise ValueError(f"{key} has no context limit: set one before streaming")
     if not keep:
         return x
-    history = state.history(key)
-    if history is None:
-        start = x.narrow(dim, 0, 0)
-        history = state.start_history(key, _History(start if fill is None else pad_time(start, keep, dim=dim, value=fill), dim))
-    return history.append(x, keep)
+    past = state.get(key)
+    if past is None:
+        past = x.narrow(dim, 0, 0) if fill is None else pad_time(x.narrow(dim, 0, 0), keep, dim=dim, value=fill)
+    if spare and fill is None and not (torch.jit.is_tracing() or torch.compiler.is_compiling()):
+        joined, kept = _Room.extend(past, x, dim, keep, keep + spare)
+        state.put(key, kept)
+        return joined
+    joined = torch.cat([past, x], dim)
+    # the last `keep` frames (all while fewer), as a slice an exported graph keeps for any length
+    kept = joined[(slice(None),) * dim + (slice(-keep, None),)]
+    # a view, unless the step brought more frames than are kept: no long chunk stays alive behind it
+    state.put(key, kept.clone() if x.shape[dim] > keep else kept)
+    return joined
 
 
 def pad_time(x: Tensor, left: int, right: int = 0, dim: int = -1, value: float = 0.0) -> Tensor:
@@ -148,11 +163,6 @@ def pad_time(x: Tensor, left: int, right: int = 0, dim: int = -1, value: float =
     dim = dim % x.dim()
     pads = [0, 0] * (x.dim() - 1 - dim) + [left, right]
     return F.pad(x, pads, value=value)
-
-
-def _describe(key: Hashable) -> str:
-    owner = key[0] if isinstance(key, tuple) else key
-    return type(owner).__name__
 
 
 def cumulative_mean(x: Tensor, dim: int = -1, window: int | None = None, last: int | None = None) -> Tensor:
@@ -166,16 +176,17 @@ def cumulative_mean(x: Tensor, dim: int = -1, window: int | None = None, last: i
     dim = dim % x.dim()
     n = x.shape[dim]
     last = n if last is None else last
-    first = n - last  # index of the first mean returned
+    # slices counted from the end, no branch on the length: an exported step holds for any history length
+    along = (slice(None),) * dim
     sums = x.to(torch.float64).cumsum(dim)
-    means = sums.narrow(dim, first, last)
-    if window is not None and window < n:
-        full = n - max(first, window)  # means over a whole window: t >= window
-        before = sums.narrow(dim, n - full - window, full)  # the sums just before those windows
-        means = torch.cat([means.narrow(dim, 0, last - full), means.narrow(dim, last - full, full) - before], dim)
+    means = sums[(*along, slice(-last, None))]
+    if window is not None:  # minus the sum just before each window (0 before the start)
+        means = means - pad_time(sums[(*along, slice(None, -window))], last, dim=dim)[(*along, slice(-last, None))]
     shape = [1] * x.dim()
     shape[dim] = last
-    counts = torch.arange(first + 1, n + 1, device=x.device, dtype=torch.float64).clamp_max(window or n)
+    counts = torch.arange(last, device=x.device, dtype=torch.float64) + (n - last + 1)
+    if window is not None:
+        counts = counts.clamp_max(window)
     return (means / counts.view(shape)).to(x.dtype)
 
 
@@ -187,29 +198,44 @@ def running_max(x: Tensor, window: int | None = None) -> Tensor:
     return F.max_pool1d(padded, window, stride=1).squeeze(1)
 
 
-def windowed_mean(key: Hashable, x: Tensor, window: int | None) -> Tensor:
+def windowed_mean(state: StepState | None, key: str, x: Tensor, window: int | None) -> Tensor:
     """:func:`cumulative_mean` along the last axis of ``x`` (…, n), one stream step at a time.
 
-    Streaming, the last ``window − 1`` earlier values are kept and put in front.
+    Streaming, the last ``window − 1`` earlier values are kept and put in front; a short
+    step sums each new value's window directly (the same means to float rounding).
     """
-    joined = with_history(key, x, dim=-1, keep=None if window is None else window - 1)
-    return cumulative_mean(joined, -1, window, last=x.shape[-1])
+    joined = with_history(state, key, x, dim=-1, keep=None if window is None else window - 1)
+    last = x.shape[-1]
+    if state is None or window is None or last > _SUMMED_STEP:
+        return cumulative_mean(joined, -1, window, last=last)
+    # a short step: each new value's window summed directly, by slices from the end (fewer and
+    # cheaper operations than a cumulative sum over the window; an exported step holds at any length)
+    values = joined.to(torch.float64)
+    sums = torch.stack([values[..., -(window + last - 1 - j) : -(last - 1 - j) or None].sum(-1) for j in range(last)], -1)
+    counts = (torch.arange(last, device=x.device, dtype=torch.float64) + (joined.shape[-1] - last + 1)).clamp_max(window)
+    return (sums / counts).to(x.dtype)
 
 
-def windowed_max(key: Hashable, x: Tensor, window: int | None) -> Tensor:
+_SUMMED_STEP = 4  # new values up to which a stream step's windowed mean sums each window itself
+
+
+def windowed_max(state: StepState | None, key: str, x: Tensor, window: int | None) -> Tensor:
     """:func:`running_max` of ``x`` (B, n), one stream step at a time (as :func:`windowed_mean`)."""
-    joined = with_history(key, x, dim=-1, keep=None if window is None else window - 1)
+    joined = with_history(state, key, x, dim=-1, keep=None if window is None else window - 1)
     return running_max(joined, window)[..., joined.shape[-1] - x.shape[-1]:]
 
 
-def multihead_attention(mha: nn.MultiheadAttention, query: Tensor, key: Tensor, context: int | None) -> Tensor:
+def multihead_attention(
+    mha: nn.MultiheadAttention, query: Tensor, key: Tensor, context: int | None,
+    state: StepState | None = None, state_key: str = "",
+) -> Tensor:
     """Causal attention through ``mha`` within ``context`` frames, query and key (B, T, D).
 
     Offline it calls the module (so LoRA wrappers of it apply); streaming it projects only
-    the new frames with the module's weights and keeps their keys and values (the KV cache),
-    which needs a plain ``nn.MultiheadAttention`` (merge LoRA adapters first).
+    the new frames with the module's weights and keeps their keys and values (the KV cache,
+    under ``state_key``), which needs a plain ``nn.MultiheadAttention`` (merge LoRA first).
     """
-    if active_stream() is None:
+    if state is None:
         frames = query.shape[1]
         allowed = attention_mask(torch.arange(frames, device=query.device), frames, context)
         if mha.batch_first:
@@ -224,7 +250,8 @@ def multihead_attention(mha: nn.MultiheadAttention, query: Tensor, key: Tensor, 
     def heads(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
         return F.linear(x, weight, bias).unflatten(-1, (mha.num_heads, -1)).transpose(1, 2)
 
-    out = cached_attention(mha, heads(query, w_q, b_q), heads(key, w_k, b_k), heads(key, w_v, b_v), context)
+    out = cached_attention(state, state_key, heads(query, w_q, b_q), heads(key, w_k, b_k), heads(key, w_v, b_v),
+                           context)
     return mha.out_proj(out.transpose(1, 2).flatten(2))
 
 
@@ -255,7 +282,8 @@ def attention_mask(
 
 
 def cached_attention(
-    key: Hashable,
+    state: StepState | None,
+    key: str,
     q: Tensor,
     k: Tensor,
     v: Tensor,
@@ -268,12 +296,15 @@ def cached_attention(
 
     The queries are the last ``m`` key frames (``n = m · queries_per_key`` queries: several
     queries per key frame, e.g. 50 Hz audio over 25 Hz video). Streaming, the keys and
-    values of the last ``context − 1`` earlier frames (the KV cache) come first. ``slopes``
-    (one per head, a tuple so that the step masks can be cached) add the ALiBi bias.
+    values of the last ``context − 1`` earlier frames (the KV cache, ``key.k`` and ``key.v``
+    in the state) come first, kept in buffers with room that each step appends to in place
+    (:func:`with_history`'s ``spare``: no copy of the cache per step). ``slopes`` (one per
+    head, a tuple so that the step masks can be cached) add the ALiBi bias.
     """
     keep = None if context is None else context - 1
-    k = with_history((key, "k"), k, dim=2, keep=keep)
-    v = with_history((key, "v"), v, dim=2, keep=keep)
+    spare = 0 if keep is None else max(16, keep // 4)  # an in-place append; a copy every `spare` frames
+    k = with_history(state, f"{key}.k", k, dim=2, keep=keep, spare=spare)
+    v = with_history(state, f"{key}.v", v, dim=2, keep=keep, spare=spare)
     mask = _step_mask(q.shape[2], k.shape[2], context, queries_per_key, slopes, q.device, q.dtype)
     return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=dropout)
 
@@ -307,3 +338,62 @@ def set_context_frames(module: nn.Module, frames: int | None) -> None:
     for sub in module.modules():
         if hasattr(sub, "context_frames"):
             sub.context_frames = frames
+
+
+class _Room:
+    """A windowed history's buffer with room for more frames, and how far it is written.
+
+    A state's entry is a view of the buffer (its ``_ROOM`` attribute: the buffer and the
+    frame where the view ends). A step whose history ends where the buffer is written so far
+    takes the room behind it and appends its frames in place: the views already handed out
+    keep their values, so the state passed in is unchanged. A second step from the same state
+    (a branch) finds the room taken and copies the history into a new buffer, as does a step
+    with no room left (once every ``capacity − keep`` frames), with more frames than the
+    buffer holds, or that records gradients (autograd must not see a shared buffer change).
+    """
+
+    __slots__ = ("buffer", "written", "lock")
+
+    def __init__(self, like: Tensor, dim: int, capacity: int, frames: Tensor) -> None:
+        self.buffer = like.new_empty(like.shape[:dim] + (capacity,) + like.shape[dim + 1:])
+        self.written = frames.shape[dim]
+        self.lock = threading.Lock()
+        self.buffer.narrow(dim, 0, self.written).copy_(frames)
+
+    def take(self, end: int, frames: int, dim: int) -> bool:
+        """Claim ``frames`` frames of room after frame ``end`` (True: nobody wrote there yet)."""
+        with self.lock:
+            if self.written != end or end + frames > self.buffer.shape[dim]:
+                return False
+            self.written = end + frames
+            return True
+
+    @classmethod
+    def extend(cls, past: Tensor, x: Tensor, dim: int, keep: int, capacity: int) -> tuple[Tensor, Tensor]:
+        """``cat([past, x], dim)`` and its last ``keep`` frames (the new entry), views of
+        ``past``'s buffer where it has room, else of a new one of ``capacity`` frames."""
+        n, m = past.shape[dim], x.shape[dim]
+        room, end = getattr(past, _ROOM, (None, 0))
+        writable = room is not None and not (torch.is_grad_enabled() and (x.requires_grad or past.requires_grad))
+        if writable and room.buffer.is_inference() and not torch.is_inference_mode_enabled():
+            writable = False  # an inference tensor changes only in inference mode
+        if writable and room.take(end, m, dim):
+            room.buffer.narrow(dim, end, m).copy_(x)
+            stop = end + m
+        elif n + m <= capacity:
+            room, stop = cls(x, dim, capacity, torch.cat([past, x], dim)), n + m
+        else:  # more frames than the buffer holds: only the entry moves into a new buffer
+            joined = torch.cat([past, x], dim)
+            room = cls(x, dim, capacity, joined.narrow(dim, n + m - keep, keep))
+            return joined, _room_view(room, dim, 0, keep)
+        length = min(keep, n + m)
+        return room.buffer.narrow(dim, stop - n - m, n + m), _room_view(room, dim, stop - length, length)
+
+
+_ROOM = "_stream_room"  # attribute of a history view: (its _Room, the frame of the buffer where the view ends)
+
+
+def _room_view(room: _Room, dim: int, start: int, length: int) -> Tensor:
+    view = room.buffer.narrow(dim, start, length)
+    setattr(view, _ROOM, (room, start + length))
+    return view

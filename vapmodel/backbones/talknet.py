@@ -14,7 +14,8 @@ Differences from the official code, both deliberate:
   pool and the global layer norm use running statistics, and the three attention layers
   are masked; with a context limit (``context_frames``, set by MM-VAP) the statistics and
   the attention see only the last ``context_frames`` frames. The same weights load in
-  both modes. Every causal layer also runs incrementally (see :mod:`.streaming`).
+  both modes. Every causal layer also runs incrementally, its stream state passed in
+  explicitly (see :mod:`.streaming`).
 
 Input: MFCCs (B, 4T, 13) at 100 Hz (see :meth:`TalkNet.mfcc`) and grayscale faces
 (B, T, 112, 112) in 0–255 at 25 fps. Output: the fused audio-visual embedding (B, T, 256).
@@ -24,7 +25,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Hashable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -38,7 +39,15 @@ from .base import Backbone
 from .causal import CausalConv1d, CausalConv2d, CausalConv3d, GlobalLayerNorm, set_causal
 from .checkpoints import CheckpointError, load_checkpoint, load_state_dict_strict
 from .speed import ChannelsLastMaxPool3d
-from .streaming import multihead_attention, windowed_mean, with_history
+from .streaming import (
+    Stateful,
+    StepState,
+    multihead_attention,
+    run_layer,
+    run_layers,
+    windowed_mean,
+    with_history,
+)
 
 __all__ = ["TalkNet", "TalkNetConfig", "mfcc"]
 
@@ -122,7 +131,8 @@ def _mfcc_matrices(nfft: int, nfilt: int, numcep: int, ceplifter: int) -> tuple[
 
 
 def mfcc(
-    audio: Tensor, n_video_frames: int | None = None, causal: bool = False, stream_key: Hashable = "mfcc"
+    audio: Tensor, n_video_frames: int | None = None, causal: bool = False,
+    state: StepState | None = None, state_key: str = "mfcc",
 ) -> Tensor:
     """TalkNet's input features: 13 MFCCs at 100 Hz from 16 kHz float audio (B, S) in [-1, 1].
 
@@ -136,15 +146,15 @@ def mfcc(
     ``causal=True`` delays the audio by 15 ms (240 zero samples in front), so MFCC frame j
     ends exactly at sample 160·(j + 1) and no feature of video frame t reads audio of
     frame t + 1 (the plain framing's last window of each frame reaches 15 ms ahead). In a
-    stream (see :mod:`.streaming`, state under ``stream_key``) those 240 samples, and the
-    one before them for the preemphasis, are the end of the previous step's audio.
+    stream (``state``, see :mod:`.streaming`; the entry ``state_key``) those 240 samples,
+    and the one before them for the preemphasis, are the end of the previous step's audio.
     """
     frame_len, frame_step, nfft = 400, 160, 512
     if n_video_frames is None:
         n_video_frames = audio.shape[1] // SAMPLES_PER_FRAME
     x = audio.to(torch.float64) * INT16_SCALE
     if causal:
-        x = with_history(stream_key, x, dim=1, keep=frame_len - frame_step + 1, fill=0.0)
+        x = with_history(state, state_key, x, dim=1, keep=frame_len - frame_step + 1, fill=0.0)
         x = x[:, 1:] - 0.97 * x[:, :-1]
     else:
         x = torch.cat([x[:, :1], x[:, 1:] - 0.97 * x[:, :-1]], dim=1)
@@ -170,7 +180,7 @@ def mfcc(
 # ---------------------------------------------------------------------------- audio encoder
 
 
-class _SqueezeExcitation(nn.Module):
+class _SqueezeExcitation(Stateful, nn.Module):
     """Channel gates from pooled features; the pool is a running mean over time when causal,
     over the last ``context_frames · rate`` frames (``rate`` frames per video frame) once
     a context limit is set."""
@@ -185,17 +195,17 @@ class _SqueezeExcitation(nn.Module):
         self.rate = rate
         self.context_frames: int | None = None
 
-    def forward(self, x: Tensor) -> Tensor:  # (B, C, F, T)
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:  # (B, C, F, T)
         if self.causal:
             window = None if self.context_frames is None else self.context_frames * self.rate
-            pooled = windowed_mean(self, x.mean(dim=2), window)  # (B, C, T)
+            pooled = windowed_mean(state, self.state_key, x.mean(dim=2), window)  # (B, C, T)
             gates = self.fc(pooled.transpose(1, 2)).transpose(1, 2).unsqueeze(2)
         else:
             gates = self.fc(x.mean(dim=(2, 3)))[:, :, None, None]
         return x * gates
 
 
-class _SEBasicBlock(nn.Module):
+class _SEBasicBlock(Stateful, nn.Module):
     """conv3×3 → ReLU → BN → conv3×3 → BN → SE, plus the (downsampled) residual, → ReLU."""
 
     def __init__(self, inplanes: int, planes: int, stride: int, reduction: int, causal: bool, rate: int) -> None:
@@ -213,14 +223,14 @@ class _SEBasicBlock(nn.Module):
                 nn.Conv2d(inplanes, planes, 1, stride=stride, bias=False), nn.BatchNorm2d(planes)
             )
 
-    def forward(self, x: Tensor) -> Tensor:
-        out = self.bn1(F.relu(self.conv1(x)))
-        out = self.se(self.bn2(self.conv2(out)))
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:
+        out = self.bn1(F.relu(run_layer(self.conv1, x, state)))
+        out = run_layer(self.se, self.bn2(run_layer(self.conv2, out, state)), state)
         residual = x if self.downsample is None else self.downsample(x)
         return F.relu(out + residual)
 
 
-class _AudioEncoder(nn.Module):
+class _AudioEncoder(Stateful, nn.Module):
     """SE-ResNet over the (13 × 4T) MFCC image; mean over frequency → (B, T, C) at 25 Hz."""
 
     def __init__(self, config: TalkNetConfig, causal: bool) -> None:
@@ -240,10 +250,11 @@ class _AudioEncoder(nn.Module):
             self.add_module(f"layer{index + 1}", nn.Sequential(*layer))
             inplanes = planes
 
-    def forward(self, mfcc: Tensor) -> Tensor:  # (B, 4T, 13)
+    def forward(self, mfcc: Tensor, state: StepState | None = None) -> Tensor:  # (B, 4T, 13)
         x = mfcc.unsqueeze(1).transpose(2, 3)  # (B, 1, 13, 4T): time is the last axis
-        x = F.relu(self.bn1(self.conv1(x)))
-        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        x = F.relu(self.bn1(run_layer(self.conv1, x, state)))
+        for layer in (self.layer1, self.layer2, self.layer3, self.layer4):
+            x = run_layers(layer, x, state)
         return x.mean(dim=2).transpose(1, 2)
 
 
@@ -296,7 +307,7 @@ class _VisualResNet(nn.Module):
         return self.avgpool(x).flatten(1)
 
 
-class _VisualFrontend(nn.Module):
+class _VisualFrontend(Stateful, nn.Module):
     """3D conv stem over (time, H, W) per sample, then a 2D ResNet-18 per frame."""
 
     def __init__(self, channels: tuple[int, int, int, int], causal: bool) -> None:
@@ -310,14 +321,14 @@ class _VisualFrontend(nn.Module):
         )
         self.resnet = _VisualResNet(channels)
 
-    def forward(self, faces: Tensor) -> Tensor:  # (B, 1, T, H, W) normalised
+    def forward(self, faces: Tensor, state: StepState | None = None) -> Tensor:  # (B, 1, T, H, W) normalised
         batch, frames = faces.shape[0], faces.shape[2]
-        x = self.frontend3D(faces).transpose(1, 2)  # (B, T, C, H', W')
+        x = run_layers(self.frontend3D, faces, state).transpose(1, 2)  # (B, T, C, H', W')
         x = self.resnet(x.reshape(batch * frames, *x.shape[2:]))
         return x.view(batch, frames, -1)
 
 
-class _DSConv1d(nn.Module):
+class _DSConv1d(Stateful, nn.Module):
     """Residual depthwise-separable block: ReLU, BN, depthwise k3, PReLU, gLN, pointwise."""
 
     def __init__(self, channels: int, causal: bool) -> None:
@@ -332,20 +343,20 @@ class _DSConv1d(nn.Module):
             nn.Conv1d(channels, channels, 1, bias=False),
         )
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.net(x) + x
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:
+        return run_layers(self.net, x, state) + x
 
 
-class _VisualTCN(nn.Module):
+class _VisualTCN(Stateful, nn.Module):
     def __init__(self, channels: int, blocks: int, causal: bool) -> None:
         super().__init__()
         self.net = nn.Sequential(*[_DSConv1d(channels, causal) for _ in range(blocks)])
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.net(x)
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:
+        return run_layers(self.net, x, state)
 
 
-class _VisualConv1D(nn.Module):
+class _VisualConv1D(Stateful, nn.Module):
     def __init__(self, channels: int, hidden: int, out: int, causal: bool) -> None:
         super().__init__()
         self.net = nn.Sequential(
@@ -355,14 +366,14 @@ class _VisualConv1D(nn.Module):
             nn.Conv1d(hidden, out, 1),
         )
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.net(x)
+    def forward(self, x: Tensor, state: StepState | None = None) -> Tensor:
+        return run_layers(self.net, x, state)
 
 
 # ---------------------------------------------------------------------------- fusion
 
 
-class _AttentionLayer(nn.Module):
+class _AttentionLayer(Stateful, nn.Module):
     """Post-LN transformer layer: queries from ``tar``, keys/values and residual from ``src``."""
 
     def __init__(self, dim: int, heads: int, dropout: float, causal: bool) -> None:
@@ -378,9 +389,9 @@ class _AttentionLayer(nn.Module):
         self.causal = causal
         self.context_frames: int | None = None
 
-    def forward(self, src: Tensor, tar: Tensor) -> Tensor:  # (B, T, C) each
+    def forward(self, src: Tensor, tar: Tensor, state: StepState | None = None) -> Tensor:  # (B, T, C) each
         if self.causal:
-            attended = multihead_attention(self.self_attn, tar, src, self.context_frames)
+            attended = multihead_attention(self.self_attn, tar, src, self.context_frames, state, self.state_key)
         else:
             src_t, tar_t = src.transpose(0, 1), tar.transpose(0, 1)
             attended = self.self_attn(tar_t, src_t, src_t, need_weights=False)[0].transpose(0, 1)
@@ -404,22 +415,26 @@ class _TalkNetModel(nn.Module):
         self.crossV2A = _AttentionLayer(d, config.heads, config.dropout, causal)
         self.selfAV = _AttentionLayer(2 * d, config.heads, config.dropout, causal)
 
-    def visual_frames(self, faces: Tensor) -> Tensor:
+    def visual_frames(self, faces: Tensor, state: StepState | None = None) -> Tensor:
         """(B, T, H, W) in 0–255 → per-frame features (B, T, C) of the 3D stem + ResNet-18."""
-        return self.visualFrontend(((faces / 255.0 - FACE_MEAN) / FACE_STD).unsqueeze(1))
+        return run_layer(self.visualFrontend, ((faces / 255.0 - FACE_MEAN) / FACE_STD).unsqueeze(1), state)
 
-    def forward(self, mfcc: Tensor, faces: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, mfcc: Tensor, faces: Tensor, state: StepState | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """Fused (B, T, 2d), and the cross-attended audio and visual streams (B, T, d)."""
-        return self.fuse(mfcc, self.visual_frames(faces))
+        return self.fuse(mfcc, self.visual_frames(faces, state), state)
 
-    def fuse(self, mfcc: Tensor, visual_frames: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """:meth:`forward` from the output of :meth:`visual_frames` (the cacheable frontend)."""
-        audio = self.audioEncoder(mfcc)
-        visual = self.visualConv1D(self.visualTCN(visual_frames.transpose(1, 2))).transpose(1, 2)
-        audio_c = self.crossA2V(src=audio, tar=visual)
-        visual_c = self.crossV2A(src=visual, tar=audio)
+    def fuse(self, mfcc: Tensor | None, visual_frames: Tensor, state: StepState | None = None,
+             audio: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`forward` from the output of :meth:`visual_frames` (the cacheable frontend);
+        ``audio``: the audio encoder's output of ``mfcc``, when already computed."""
+        if audio is None:
+            audio = run_layer(self.audioEncoder, mfcc, state)
+        visual = run_layer(self.visualTCN, visual_frames.transpose(1, 2), state)
+        visual = run_layer(self.visualConv1D, visual, state).transpose(1, 2)
+        audio_c = self.crossA2V(src=audio, tar=visual, state=state)
+        visual_c = self.crossV2A(src=visual, tar=audio, state=state)
         both = torch.cat([audio_c, visual_c], dim=2)
-        return self.selfAV(src=both, tar=both), audio_c, visual_c
+        return self.selfAV(src=both, tar=both, state=state), audio_c, visual_c
 
 
 class _Head(nn.Module):
@@ -508,30 +523,37 @@ class TalkNet(Backbone):
 
     mfcc = staticmethod(mfcc)
 
-    def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
-        """MFCCs of the 16 kHz audio (B, 640·T) and the faces, as :meth:`encode` takes them."""
-        features = mfcc(audio, n_video_frames=faces.shape[1], causal=self.causal, stream_key=(self, "mfcc"))
-        return {"mfcc": features, "faces": faces}
+    def trunk_features(self, audio: Tensor, n_frames: int, state: StepState | None = None) -> dict[str, Tensor]:
+        """MFCCs (B, 4T, 13) of the 16 kHz audio (B, 640·T)."""
+        return {"mfcc": mfcc(audio, n_frames, self.causal, state, f"{self.state_key}.mfcc")}
 
-    def encode(self, mfcc: Tensor, faces: Tensor) -> Tensor:
+    def frontend_features(self, faces: Tensor) -> dict[str, Tensor]:
+        """The faces (B, T, 112, 112) in 0–255 as they are."""
+        return {"faces": faces}
+
+    def encode(self, mfcc: Tensor, faces: Tensor, state: StepState | None = None) -> Tensor:
         """Fused audio-visual embedding (B, T, 256) from MFCC (B, 4T, 13) and faces (B, T, H, W)."""
         _check_lengths(mfcc, faces)
-        return self.model(mfcc, faces)[0]
+        return self.model(mfcc, faces, state)[0]
 
-    def frontend(self, faces: Tensor) -> dict[str, Tensor]:
+    def frontend(self, faces: Tensor, state: StepState | None = None) -> dict[str, Tensor]:
         """The pretrained per-frame visual frontend: ``visual`` (B, T, C)."""
-        return {"visual": self.model.visual_frames(faces)}
+        return {"visual": self.model.visual_frames(faces, state)}
 
-    def trunk(self, mfcc: Tensor, visual: Tensor) -> Tensor:
-        """:meth:`encode` from the MFCCs and the :meth:`frontend` output."""
-        _check_lengths(mfcc, visual.unsqueeze(-1))
-        return self.model.fuse(mfcc, visual)[0]
+    def trunk(self, mfcc: Tensor | None = None, visual: Tensor | None = None, state: StepState | None = None,
+              audio_frames: Tensor | None = None) -> Tensor:
+        """:meth:`encode` from the MFCCs and the :meth:`frontend` output; ``audio_frames``
+        (B, T, C) instead of the MFCCs: the audio encoder's output, computed elsewhere (an
+        exported engine, see :mod:`vapmodel.engine`)."""
+        if audio_frames is None:
+            _check_lengths(mfcc, visual.unsqueeze(-1))
+        return self.model.fuse(mfcc, visual, state, audio_frames)[0]
 
-    def forward(self, audio_or_mfcc: Tensor, faces: Tensor) -> Tensor:
+    def forward(self, audio_or_mfcc: Tensor, faces: Tensor, state: StepState | None = None) -> Tensor:
         """``(mfcc (B, 4T, 13), faces)`` or, as every Backbone, ``(audio (B, S), faces)``."""
         if audio_or_mfcc.dim() == 2:
-            return super().forward(audio_or_mfcc, faces)
-        return self.encode(audio_or_mfcc, faces)
+            return super().forward(audio_or_mfcc, faces, state)
+        return self.encode(audio_or_mfcc, faces, state)
 
     def conv_batchnorm_pairs(self) -> Iterator[tuple[str, str]]:
         """The stem, the ResNet-18's and the audio encoder's convolutions with a BatchNorm right after them."""

@@ -18,7 +18,8 @@ context limit (``context_frames`` video frames, set by MM-VAP) the running maxim
 attention see only that much past. Absolute positions would make a frame's features
 depend on where its window starts (and end after 30 s), so causal mode adds the same
 position, the table's first row, to every frame: the encoder becomes shift-invariant and
-runs on sequences of any length, incrementally too (see :mod:`.streaming`).
+runs on sequences of any length, incrementally too, its stream state passed in explicitly
+(see :mod:`.streaming`).
 """
 
 from __future__ import annotations
@@ -42,7 +43,14 @@ from vapmodel.backbones.checkpoints import (
     load_state_dict_strict,
     sub_state_dict,
 )
-from vapmodel.backbones.streaming import cached_attention, windowed_max, with_history
+from vapmodel.backbones.streaming import (
+    Stateful,
+    StepState,
+    cached_attention,
+    run_layer,
+    windowed_max,
+    with_history,
+)
 
 N_FFT = 400
 HOP_LENGTH = 160  # 100 mel frames per second
@@ -117,7 +125,7 @@ def _mel_filters(n_mels: int) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(bank.T)).float()
 
 
-class WhisperLogMel(nn.Module):
+class WhisperLogMel(Stateful, nn.Module):
     """16 kHz audio (B, S) -> Whisper log-mel (B, n_mels, S // 160), normalised per sample.
 
     log10 power mel spectrogram, floored at (maximum - 8), then (x + 4) / 4. The maximum is
@@ -134,10 +142,10 @@ class WhisperLogMel(nn.Module):
         self.register_buffer("window", torch.hann_window(N_FFT), persistent=False)
         self.register_buffer("filters", _mel_filters(n_mels), persistent=False)
 
-    def forward(self, audio: Tensor) -> Tensor:
+    def forward(self, audio: Tensor, state: StepState | None = None) -> Tensor:
         audio = audio.float()
         if self.causal:
-            audio = with_history((self, "audio"), audio, dim=-1, keep=N_FFT - HOP_LENGTH, fill=0.0)
+            audio = with_history(state, f"{self.state_key}.audio", audio, dim=-1, keep=N_FFT - HOP_LENGTH, fill=0.0)
             stft = torch.stft(audio, N_FFT, HOP_LENGTH, window=self.window, center=False, return_complex=True)
         else:
             stft = torch.stft(audio, N_FFT, HOP_LENGTH, window=self.window, return_complex=True)[..., :-1]
@@ -145,7 +153,7 @@ class WhisperLogMel(nn.Module):
         log_mel = mel.clamp_min(1e-10).log10()
         if self.causal:
             window = None if self.context_frames is None else self.context_frames * MEL_FRAMES_PER_VIDEO_FRAME
-            peak = windowed_max((self, "peak"), log_mel.amax(dim=1), window).unsqueeze(1)
+            peak = windowed_max(state, f"{self.state_key}.peak", log_mel.amax(dim=1), window).unsqueeze(1)
         else:
             peak = log_mel.amax(dim=(1, 2), keepdim=True)
         return (torch.maximum(log_mel, peak - 8.0) + 4.0) / 4.0
@@ -162,7 +170,7 @@ def sinusoids(length: int, channels: int, max_timescale: float = 10_000.0) -> Te
     return torch.cat([torch.sin(scaled_time), torch.cos(scaled_time)], dim=1)
 
 
-class MultiHeadAttention(nn.Module):
+class MultiHeadAttention(Stateful, nn.Module):
     """Whisper's attention (``key`` has no bias); self-attention or attention to ``context``."""
 
     def __init__(self, width: int, heads: int) -> None:
@@ -177,14 +185,14 @@ class MultiHeadAttention(nn.Module):
         return x.view(*x.shape[:2], self.heads, -1).transpose(1, 2)
 
     def forward(self, x: Tensor, context: Tensor | None = None, causal: bool = False,
-                window: int | None = None, queries_per_key: int = 1) -> Tensor:
+                window: int | None = None, queries_per_key: int = 1, state: StepState | None = None) -> Tensor:
         """Attention from ``x`` to ``context`` (default: ``x`` itself). Causal: to its last
         ``window`` frames, ``queries_per_key`` frames of ``x`` per context frame; streaming,
         over the cached keys and values of the earlier frames too."""
         source = x if context is None else context
         q, k, v = (self._split_heads(p) for p in (self.query(x), self.key(source), self.value(source)))
         if causal:
-            attended = cached_attention(self, q, k, v, window, queries_per_key)
+            attended = cached_attention(state, self.state_key, q, k, v, window, queries_per_key)
         else:
             attended = F.scaled_dot_product_attention(q, k, v)
         return self.out(attended.transpose(1, 2).flatten(2))
@@ -200,14 +208,15 @@ class ResidualAttentionBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.mlp_ln = nn.LayerNorm(width)
 
-    def forward(self, x: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
+    def forward(self, x: Tensor, causal: bool = False, window: int | None = None,
+                state: StepState | None = None) -> Tensor:
         """Full attention, or causal attention to the last ``window`` frames (None: all)."""
         h = self.attn_ln(x)
-        x = x + self.attn(h, causal=causal, window=window)
+        x = x + self.attn(h, causal=causal, window=window, state=state)
         return x + self.mlp(self.mlp_ln(x))
 
 
-class WhisperEncoder(nn.Module):
+class WhisperEncoder(Stateful, nn.Module):
     """Whisper's audio encoder: log-mel (B, n_mels, M) -> (B, ceil(M / 2), width) at 50 Hz."""
 
     def __init__(self, dims: WhisperDims, causal: bool = False) -> None:
@@ -222,14 +231,14 @@ class WhisperEncoder(nn.Module):
         self.blocks = nn.ModuleList(ResidualAttentionBlock(dims.width, dims.heads) for _ in range(dims.layers))
         self.ln_post = nn.LayerNorm(dims.width)
 
-    def forward(self, mel: Tensor) -> Tensor:
-        x = F.gelu(self.conv2(F.gelu(self.conv1(mel)))).transpose(1, 2)
+    def forward(self, mel: Tensor, state: StepState | None = None) -> Tensor:
+        x = F.gelu(run_layer(self.conv2, F.gelu(run_layer(self.conv1, mel, state)), state)).transpose(1, 2)
         x = x + self._positions(x.shape[1]).to(x.dtype)
         window = None
         if self.causal and self.context_frames is not None:
             window = self.context_frames * TOKENS_PER_VIDEO_FRAME
         for block in self.blocks:
-            x = block(x, self.causal, window)
+            x = block(x, self.causal, window, state)
         return self.ln_post(x)
 
     def _positions(self, frames: int) -> Tensor:
@@ -246,7 +255,7 @@ class WhisperEncoder(nn.Module):
 
 # --- loading ---------------------------------------------------------------------------
 
-# Hugging Face transformers' encoder names -> openai-whisper's (../shared/docs/reference.md §5).
+# Hugging Face transformers' encoder names -> openai-whisper's (the two checkpoint layouts read).
 _HF_TO_OPENAI = (
     (r"^embed_positions\.weight$", "positional_embedding"),
     (r"^layers\.(\d+)\.self_attn\.q_proj\.", r"blocks.\1.attn.query."),

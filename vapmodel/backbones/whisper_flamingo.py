@@ -19,7 +19,7 @@ are audio frames: a starting point, not a trained fusion.
 Causal mode: every part is causal (see whisper.py and avhubert.py); audio frame i attends
 only to video frames <= i // 2, i.e. up to the video frame it belongs to, and to the last
 ``context_frames`` of them once MM-VAP sets a context limit. Every part runs incrementally
-too (see :mod:`.streaming`).
+too, its stream state passed in explicitly (see :mod:`.streaming`).
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ from vapmodel.backbones.avhubert import (
 )
 from vapmodel.backbones.base import Backbone
 from vapmodel.backbones.checkpoints import load_checkpoint, load_state_dict_strict
+from vapmodel.backbones.streaming import Stateful, StepState, run_layer
 from vapmodel.backbones.whisper import (
     TOKENS_PER_VIDEO_FRAME,
     WHISPER_SIZES,
@@ -97,7 +98,7 @@ class WhisperFlamingoConfig:
         )
 
 
-class GatedCrossAttentionBlock(nn.Module):
+class GatedCrossAttentionBlock(Stateful, nn.Module):
     """Flamingo block of Whisper-Flamingo (its parameter names): tanh-gated cross-attention
     to the video and tanh-gated feed-forward, both residual, gates initialised to 0."""
 
@@ -110,11 +111,12 @@ class GatedCrossAttentionBlock(nn.Module):
         self.ff = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
         self.ff_gate = nn.Parameter(torch.zeros(1))
 
-    def forward(self, x: Tensor, video: Tensor, causal: bool = False, window: int | None = None) -> Tensor:
+    def forward(self, x: Tensor, video: Tensor, causal: bool = False, window: int | None = None,
+                state: StepState | None = None) -> Tensor:
         """Audio frames x (B, 2T, width) attend to video (B, T, width): all of it, or (causal)
         the last ``window`` video frames up to their own."""
         h = self.gated_x_attn_ln(x)
-        attended = self.gated_x_attn(h, video, causal, window, TOKENS_PER_VIDEO_FRAME)
+        attended = self.gated_x_attn(h, video, causal, window, TOKENS_PER_VIDEO_FRAME, state)
         x = x + self.attn_gate.tanh() * attended
         return x + self.ff_gate.tanh() * self.ff(self.ff_ln(x))
 
@@ -169,33 +171,36 @@ class WhisperFlamingo(Backbone):
         )
         self.out_proj = nn.Linear(width, config.dim)
 
-    def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
-        """Whisper log-mel (B, n_mels, 4 T) and normalised mouth crops (B, T, 88, 88)."""
-        frames = faces.shape[1]
-        if audio.shape[-1] != frames * SAMPLES_PER_FRAME:
+    def trunk_features(self, audio: Tensor, n_frames: int, state: StepState | None = None) -> dict[str, Tensor]:
+        """Whisper log-mel (B, n_mels, 4 T) of the audio (B, 640·T)."""
+        if audio.shape[-1] != n_frames * SAMPLES_PER_FRAME:
             raise ValueError(
-                f"audio has {audio.shape[-1]} samples for {frames} video frames; "
-                f"expected {frames * SAMPLES_PER_FRAME} ({SAMPLES_PER_FRAME} per frame)"
+                f"audio has {audio.shape[-1]} samples for {n_frames} video frames; "
+                f"expected {n_frames * SAMPLES_PER_FRAME} ({SAMPLES_PER_FRAME} per frame)"
             )
-        return {"mel": self.log_mel(audio), "mouths": mouth_rois(faces, self.config.mouth_roi)}
+        return {"mel": run_layer(self.log_mel, audio, state)}
 
-    def encode(self, mel: Tensor, mouths: Tensor) -> Tensor:
+    def frontend_features(self, faces: Tensor) -> dict[str, Tensor]:
+        """Normalised mouth crops (B, T, 88, 88) of the faces."""
+        return {"mouths": mouth_rois(faces, self.config.mouth_roi)}
+
+    def encode(self, mel: Tensor, mouths: Tensor, state: StepState | None = None) -> Tensor:
         """(B, T, dim) at 25 Hz from :meth:`features`."""
-        return self.trunk(mel, **self.frontend(mouths))
+        return self.trunk(mel, **self.frontend(mouths, state), state=state)
 
-    def frontend(self, mouths: Tensor) -> dict[str, Tensor]:
+    def frontend(self, mouths: Tensor, state: StepState | None = None) -> dict[str, Tensor]:
         """The pretrained per-frame lip frontend: ``video`` (B, T, C)."""
-        return {"video": self.video.feature_extractor_video(mouths)}
+        return {"video": run_layer(self.video.feature_extractor_video, mouths, state)}
 
-    def trunk(self, mel: Tensor, video: Tensor) -> Tensor:
+    def trunk(self, mel: Tensor, video: Tensor, state: StepState | None = None) -> Tensor:
         """:meth:`encode` from the log-mel and the :meth:`frontend` output."""
         batch, frames = video.shape[:2]
-        audio = self.audio(mel)  # (B, 2T, width) at 50 Hz
+        audio = run_layer(self.audio, mel, state)  # (B, 2T, width) at 50 Hz
         if audio.shape[1] != TOKENS_PER_VIDEO_FRAME * frames:
             raise ValueError(f"{mel.shape[-1]} mel frames do not match {frames} video frames (4 per frame)")
-        video = self.video_projection(self.video.encode_frames(video))  # (B, T, width)
+        video = self.video_projection(self.video.encode_frames(video, state))  # (B, T, width)
         for block in self.fusion:
-            audio = block(audio, video, self.causal, self.context_frames)
+            audio = block(audio, video, self.causal, self.context_frames, state)
         pooled = audio.view(batch, frames, TOKENS_PER_VIDEO_FRAME, -1).mean(dim=2)
         return self.out_proj(pooled)
 

@@ -13,7 +13,12 @@ import argparse
 from pathlib import Path
 
 from vapdata.cliutil import CommandError, existing_dir, positive_int
-from vapmodel.commands.train import add_config_arguments, check_shards, load_run_config, run_errors
+from vapmodel.commands.train import (
+    add_config_arguments,
+    check_shards,
+    load_run_config,
+    printed_config,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,14 +30,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapdata.splits import SplitError, load_splits
+    from vapdata.splits import load_splits
 
-    check_shards(args.shards)
     config = load_run_config(args, args.config)
-    try:
-        available = load_splits(args.shards)["n_folds"]
-    except SplitError as error:
-        raise CommandError(str(error)) from None
+    if printed_config(args, config):
+        return 0
+    check_shards(args.shards)
+    available = load_splits(args.shards)["n_folds"]
     if args.folds > available:
         raise CommandError(
             f"splits.json has {available} fold(s), {args.folds} requested: "
@@ -40,10 +44,7 @@ def run(args: argparse.Namespace) -> int:
         )
     from vapmodel.cv import cross_validate
 
-    try:
-        cross_validate(config, args.shards, args.out, args.folds, progress=not args.no_progress)
-    except run_errors() as error:
-        raise CommandError(str(error)) from None
+    cross_validate(config, args.shards, args.out, args.folds, progress=not args.no_progress)
     print((args.out / "cv.md").read_text())
     print(f"cross-validation: {args.out / 'cv.json'} and {args.out / 'cv.md'}")
     return 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import CommandError, comma_list, existing_dir, non_negative_int
+from vapdata.cliutil import comma_list, existing_dir, non_negative_int
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,22 +32,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapmodel.commands.train import check_shards, run_errors
+    from vapmodel.commands.train import check_shards
     from vapmodel.evaluate import evaluate_run
     from vapmodel.reports import markdown_table, write_json, write_text
 
     check_shards(args.shards, need_splits=args.split != "all")
     out = args.out or args.checkpoint / f"eval_{args.split}.json"
-    try:
-        report = evaluate_run(args.checkpoint, args.shards, args.split, args.fold, args.weights,
-                              tune=not args.no_tune, progress=not args.no_progress,
-                              corpora=args.corpus, languages=args.languages)  # fmt: skip
-    except run_errors() as error:
-        raise CommandError(str(error)) from None
+    report = evaluate_run(args.checkpoint, args.shards, args.split, args.fold, args.weights,
+                          tune=not args.no_tune, progress=not args.no_progress,
+                          corpora=args.corpus, languages=args.languages)  # fmt: skip
     write_json(out, report)
     meta = report["meta"]
     table = markdown_table(report, f"{meta['split']} split, fold {meta['fold']}, {meta['setting']}")
     write_text(out.with_suffix(".md"), table)
     print(table)
     print(f"report: {out} and {out.with_suffix('.md')}")
+    if out.parent.resolve() == Path(args.checkpoint).resolve() and out.match("eval_*.json"):
+        from vapmodel.model_folder import write_model_card
+
+        print(f"model card: {write_model_card(args.checkpoint)} (with this report's metrics)")
     return 0

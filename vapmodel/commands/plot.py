@@ -31,16 +31,13 @@ def run(args: argparse.Namespace) -> int:
     from vapdata.index import read_index
     from vapmodel.commands.train import check_shards
     from vapmodel.evaluate import session_outputs
-    from vapmodel.runs import RunError, load_run
+    from vapmodel.runs import load_run
 
     check_shards(args.shards, need_splits=False)
     entry = next((e for e in read_index(args.shards) if e.id == args.session), None)
     if entry is None:
         raise CommandError(f"session {args.session!r} is not in {args.shards}/{INDEX_NAME}; see `vapdata inspect`")
-    try:
-        model, config, _ = load_run(args.checkpoint, args.weights)
-    except RunError as error:
-        raise CommandError(str(error)) from None
+    model, config, _ = load_run(args.checkpoint, args.weights)
     hz = config.data.frame_hz
     output = next(session_outputs(model, config, args.shards, [entry], progress=False))
     events = extract_events(output.va, hz)

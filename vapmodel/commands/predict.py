@@ -2,7 +2,8 @@
 
 Per-frame p_now, p_future, VA and face presence of one session through the streaming
 path (each frame once), as a Parquet or CSV table; ``--events`` the predicted turn-taking
-moments at the run's tuned thresholds (JSON), ``--png`` a timeline picture.
+moments at the run's tuned thresholds (JSON), ``--png`` a timeline picture, ``--annotations``
+NOVA, ELAN and Praat files of both (vapmodel.prediction_annotations).
 """
 
 from __future__ import annotations
@@ -10,20 +11,24 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import CommandError, existing_dir, existing_file, positive_int
+from vapdata.cliutil import CommandError, check_outputs, existing_dir, existing_file, positive_int
+from vapmodel.commands.export import add_engine_arguments
 
 MOMENT_COLOURS = {"shift": "tab:green", "hold": "tab:red", "pred_shift": "tab:olive", "pred_backchannel": "tab:purple"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", type=existing_dir, required=True, metavar="RUN", help="run directory of `vapmodel train`")
+    parser.add_argument("--checkpoint", type=existing_dir, required=True, metavar="RUN", help="run directory of `vapmodel train`, or a model folder of `vapmodel export --format hf`")
     parser.add_argument("--weights", choices=("best", "last"), default="best")
     add_source_arguments(parser)
     parser.add_argument("--out", type=Path, required=True, help="per-frame table: .parquet or .csv")
     parser.add_argument("--events", type=Path, default=None, metavar="FILE.json", help="predicted turn-taking moments")
     parser.add_argument("--png", type=Path, default=None, help="timeline picture of the outputs and moments")
+    parser.add_argument("--annotations", type=Path, default=None, metavar="DIR",
+                        help="NOVA, ELAN (.eaf) and Praat (.TextGrid) files of the outputs and moments (docs/interop.md)")
     parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch CPU threads (default 1: a frame is many small operations, and more threads mostly wait on each other)")
+    add_engine_arguments(parser)
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -40,16 +45,17 @@ def add_source_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapmodel.predict import PredictInputError, check_table_path, predict_source, write_table
+    from vapmodel.predict import check_table_path, predict_source, write_table
     from vapmodel.predicted_events import moments_report, run_thresholds
     from vapmodel.reports import write_json
-    from vapmodel.runs import RunError
     from vapmodel.stream import StreamingError, load_predictor
 
     try:
         check_table_path(args.out)
+        check_outputs({"--out": args.out, "--events": args.events, "--png": args.png},
+                      {"--annotations": args.annotations}, inputs=[*(args.audio or ()), *(args.video or ())])  # fmt: skip
         source = frame_source(args)
-        predictor = load_predictor(args.checkpoint, args.weights, args.threads)
+        predictor = load_predictor(args.checkpoint, args.weights, args.threads, args.engine, args.providers)
         if source.cameras and predictor.build_config is None:
             raise CommandError(
                 f"{args.checkpoint}: no build_config.json in the run or its shards, so the face tracker's "
@@ -58,12 +64,12 @@ def run(args: argparse.Namespace) -> int:
         for warning in source.warnings:
             print(f"warning: {warning}")
         table = predict_source(predictor, source, progress=not args.no_progress)
-    except (PredictInputError, RunError, StreamingError) as error:  # e.g. videos, but no build config for the tracker
-        raise CommandError(f"{args.checkpoint}: {error}" if isinstance(error, StreamingError) else str(error)) from None
+    except StreamingError as error:  # the run's streaming setup, named by its folder
+        raise CommandError(f"{args.checkpoint}: {error}") from None
     write_table(table, args.out)
     print(f"{len(table)} frames ({len(table) / table.frame_hz:.1f} s) of {source.name}: {args.out}")
     report = None
-    if args.events or args.png:
+    if args.events or args.png or args.annotations:
         report = moments_report(table, *run_thresholds(args.checkpoint))
     if args.events:
         write_json(args.events, report)
@@ -72,6 +78,11 @@ def run(args: argparse.Namespace) -> int:
     if args.png:
         draw_timeline(table, report, source.name, args.png)
         print(f"timeline: {args.png}")
+    if args.annotations:
+        from vapmodel.prediction_annotations import write_prediction_annotations
+
+        paths = write_prediction_annotations(args.annotations, table, report, source.name, source.roles, source.media)
+        print(f"annotations: {len(paths)} files in {args.annotations} (NOVA, ELAN, Praat)")
     return 0
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import CommandError
 from vapdata.events import EVENT_TYPES
 from vapmodel.reports import FORMATS, TABLES
 
@@ -32,12 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vapmodel.reports import Protocol, ReportError, paper_table, read_source
+    from vapmodel.reports import Protocol, paper_table, read_source
 
-    try:
-        sources = [read_source(path) for path in args.sources]
-    except ReportError as error:
-        raise CommandError(str(error)) from None
+    sources = [read_source(path) for path in args.sources]
     protocol = Protocol(balanced=args.protocol == "balanced", tuned=args.threshold == "tuned")
     print(paper_table(sources, args.table, protocol, args.event, args.fmt), end="")
     return 0

@@ -1,7 +1,8 @@
 """`vapmodel train --shards DIR [--fold K] [--backbone B] [--config FILE] [--set k=v ...] --out RUN`.
 
 Defaults: fold 0 of DIR/splits.json and the paper's TalkNet config (LoRA r = alpha = 16);
-`--config tiny` gives a seconds-per-epoch CPU model for trying the toolkit out.
+`--config tiny` gives a seconds-per-epoch CPU model for trying the toolkit out; `--config demo`
+the tiny model trained long enough on the synthetic corpus to show on the live page.
 `--backbone NAME` starts from that backbone's packaged config (its options, LoRA r/alpha,
 batch size); `--config` and `--set` still override it.
 `--resume RUN` continues a run from its last checkpoint with its own config.
@@ -13,8 +14,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import CommandError, comma_list, existing_dir, non_negative_int
+from vapdata.cliutil import (
+    CommandError,
+    add_settings_arguments,
+    comma_list,
+    existing_dir,
+    non_negative_int,
+)
 from vapdata.constants import INDEX_NAME, SPLITS_NAME
+from vapdata.settings import settings_yaml
 from vapmodel.backbone_names import BACKBONES
 
 
@@ -25,29 +33,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     parser.add_argument("--corpus", type=comma_list, default=None, help="train on these corpora only, e.g. noxi,noxij")
     parser.add_argument("--languages", type=comma_list, default=None, help="train on these languages only, e.g. en,de,fr")
-    parser.add_argument("--resume", type=existing_dir, default=None, metavar="RUN", help="continue this run directory")
+    parser.add_argument("--resume", type=existing_dir, default=None, metavar="RUN", help="continue this run directory exactly from its last resume point (one stopped before its first starts again)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """--backbone, --config and --set, shared by train and cv."""
+    """--backbone, --config, --set and --print-config, shared by train and cv."""
     parser.add_argument("--backbone", choices=BACKBONES, default=None,
                         help="start from this backbone's packaged config (options, LoRA r/alpha, batch size)")
-    parser.add_argument("--config", default=None,
-                        help="packaged config name (tiny, talknet, whisper_flamingo_small, cpc_resnet, paper_*) "
-                             "or YAML file, applied over --backbone's; None: talknet, or --backbone's")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
+    add_settings_arguments(parser, example="train.lr=3e-4", config_help=(
+        "packaged config name (tiny, demo, talknet, whisper_flamingo_small, cpc_resnet, paper_*) "
+        "or YAML file, applied over --backbone's; None: talknet, or --backbone's"))
 
 
 def load_run_config(args: argparse.Namespace, source: str | Path | None, extra: list[str] = ()):
-    """The config of --config/--backbone/--set (plus ``extra`` overrides), or a one-line error."""
-    from vapmodel.config import ConfigError, load_config
+    """The config of --config/--backbone/--set (plus ``extra`` overrides); a ConfigError names the key."""
+    from vapmodel.config import load_config
 
-    try:
-        return load_config(source, [*args.overrides, *extra], backbone=args.backbone)
-    except ConfigError as error:
-        raise CommandError(str(error)) from None
+    return load_config(source, [*args.overrides, *extra], backbone=args.backbone)
+
+
+def printed_config(args: argparse.Namespace, config) -> bool:
+    """With --print-config: the config printed as YAML (True: stop, nothing created)."""
+    if args.print_config:
+        print(settings_yaml(config), end="")
+    return args.print_config
 
 
 def selection_overrides(args: argparse.Namespace) -> list[str]:
@@ -70,17 +80,6 @@ def check_shards(shards: Path, need_splits: bool = True) -> None:
         raise CommandError(f"{shards} has no {SPLITS_NAME}: run `vapdata splits --shards {shards}` first")
 
 
-def run_errors() -> tuple[type[Exception], ...]:
-    """The errors of training and evaluation a command reports as one line (imported here: they pull in torch)."""
-    from vapdata.shards import ShardFormatError
-    from vapdata.splits import SplitError
-    from vapmodel.backbones.checkpoints import CheckpointError
-    from vapmodel.config import ConfigError
-    from vapmodel.runs import RunError, SelectionError
-
-    return SplitError, SelectionError, RunError, ConfigError, ShardFormatError, CheckpointError
-
-
 def run(args: argparse.Namespace) -> int:
     from vapmodel.runs import CONFIG_FILE
 
@@ -93,18 +92,18 @@ def run(args: argparse.Namespace) -> int:
     else:
         config_source, run_dir = args.config, args.out
     config = load_run_config(args, config_source, selection_overrides(args))
+    if printed_config(args, config):
+        return 0
     shards = args.shards or (_recorded_shards(run_dir) if args.resume else None)
     if shards is None:
         raise CommandError("--shards DIR is required (the output folder of `vapdata build`)")
     check_shards(shards)
     if args.resume is None and (run_dir / CONFIG_FILE).exists():
-        raise CommandError(f"{run_dir} already holds a run: pass --resume {run_dir} or choose another --out")
+        raise CommandError(f"{run_dir} already holds a run: continue it with --resume {run_dir} (a run "
+                           "stopped before its first checkpoint starts again from the beginning) or choose another --out")
     from vapmodel.train import train
 
-    try:
-        train(config, shards, run_dir, resume=args.resume is not None, progress=not args.no_progress)
-    except run_errors() as error:
-        raise CommandError(str(error)) from None
+    train(config, shards, run_dir, resume=args.resume is not None, progress=not args.no_progress)
     print(f"run: {run_dir} (best.safetensors, last.safetensors, config.yaml, logs/)")
     return 0
 
@@ -113,4 +112,4 @@ def _recorded_shards(run_dir: Path) -> Path | None:
     """The shard directory a run was trained on (from its run.json), if recorded."""
     from vapmodel.runs import INFO_FILE, read_run_info
 
-    return Path(read_run_info(run_dir)["shards"]) if (run_dir / INFO_FILE).is_file() else None
+    return Path(read_run_info(run_dir).shards) if (run_dir / INFO_FILE).is_file() else None
