@@ -11,7 +11,7 @@ from vapdata.cli import main as vapdata_main
 from vapdata.cliutil import build_parser
 from vapdata.commands.build import config_from_args
 from vapdata.settings import iter_settings, setting_range
-from vapmodel.backbone_names import BACKBONES
+from vapmodel.backbone_names import BACKBONE_OPTIONS, BACKBONES, COMMON_OPTIONS
 from vapmodel.cli import main as vapmodel_main
 from vapmodel.config import (
     BACKBONE_CONFIGS,
@@ -54,11 +54,26 @@ def test_overrides_are_parsed_as_yaml_values() -> None:
         ("train.epochs=many", "train.epochs must be int"),
         ("no_equals_sign", "section.key=value"),
         ("data.future_s=1.0", "future_s"),
+        ("backbone.options.freeze_batchnorm=false", "backbone.options.freeze_batchnorm.*no option"),
+        ("backbone.options.batchnorm=running", "backbone.options.batchnorm.*frozen, batch"),
     ],
 )
 def test_bad_overrides_say_which_key(override: str, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         load_config("tiny", [override])
+
+
+def test_the_backbone_option_table_matches_the_factories() -> None:
+    import inspect
+
+    from vapmodel.backbones import _FACTORIES
+    from vapmodel.backbones.whisper_flamingo import build_whisper_flamingo
+
+    for name, factory in _FACTORIES.items():
+        if name == "whisper_flamingo":
+            factory = build_whisper_flamingo  # its factory passes **options through
+        parameters = list(inspect.signature(factory).parameters)
+        assert tuple(parameters) == (*COMMON_OPTIONS, *BACKBONE_OPTIONS[name]), name
 
 
 def test_unknown_config_name_lists_the_packaged_ones() -> None:
@@ -173,6 +188,16 @@ def test_printed_build_config_reads_back_to_the_same_fingerprint(tmp_path, capsy
     again = config_from_args(parser.parse_args(["build", "noxi", "--root", str(root), "--config", str(printed)]))
     assert again.fingerprint() == expected.fingerprint() and again == expected
     assert not out.exists()
+
+
+def test_build_config_prints_without_a_corpus_but_a_build_needs_one(tmp_path, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert vapdata_main(["build", "--print-config", "--set", "face_crf=18"]) == 0
+    assert "face_crf: 18" in capsys.readouterr().out
+    for argv in (["build"], ["build", "noxi"], ["build", "--root", str(tmp_path)]):
+        assert vapdata_main(argv) == 2
+        assert "vapdata build noxi --root DIR" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_build_flags_win_over_set_which_wins_over_the_file(tmp_path) -> None:

@@ -168,7 +168,8 @@ def test_train_and_evaluate_commands_end_to_end(tmp_path: Path) -> None:
     run = tmp_path / "run"
     train_args = ["train", "--shards", str(shards), "--config", "tiny", "--out", str(run), "--no-progress",
                   "--set", "data.context_s=2", "--set", "train.epochs=1", "--set", "train.max_steps_per_epoch=2",
-                  "--set", "train.val_events=false", "--set", "data.batch_size=2", "--set", "eval.step_s=1.0"]
+                  "--set", "train.val_events=false", "--set", "data.batch_size=2", "--set", "eval.step_s=1.0",
+                  "--set", "backbone.options.batchnorm=batch"]  # trained as the demo model is: recorded
     assert main(train_args) == 2  # no splits.json yet: a one-line error, not a traceback
     sessions = [SplitSession(e.id, e.language, e.duration_s / 3600) for e in entries]
     write_splits(shards / "splits.json", make_splits(sessions, n_folds=1, seed=0))
@@ -178,6 +179,9 @@ def test_train_and_evaluate_commands_end_to_end(tmp_path: Path) -> None:
     assert main(["evaluate", "--checkpoint", str(run), "--shards", str(shards), "--out", str(out), "--no-progress"]) == 0
     report = json.loads(out.read_text())
     assert set(EVENT_TYPES) <= set(report) and report["meta"]["causal"] is True
+    assert report["meta"]["training"].startswith("trained with batch-statistics BatchNorm")
+    assert report["meta"]["setting"] == f"causal; {report['meta']['training']}"
+    assert "batch-statistics BatchNorm" in (run / "README.md").read_text()  # and the model card says so
     assert report["meta"]["split"] == "test" and out.with_suffix(".md").is_file()
     png = tmp_path / "plot.png"
     plot = ["plot", "--checkpoint", str(run), "--shards", str(shards), "--session", "synth/a", "--out", str(png)]

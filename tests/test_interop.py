@@ -254,6 +254,7 @@ def test_the_model_card_holds_licence_metrics_use_and_limits(run_dir: Path, tmp_
     for heading in ("## Intended use", "## Limits", "## How to run", "## Evaluation", "## Licence"):
         assert heading in card.text
     assert "StreamingPredictor.from_run" in card.text and "detector `haar`" in card.text
+    assert "batch-statistics" not in card.text  # trained causally: nothing to say
 
     whisper = tmp_path / "wf_run"
     shutil.copytree(run_dir, whisper)

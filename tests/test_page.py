@@ -103,6 +103,14 @@ def screenshot_tool():
     return module
 
 
+def test_a_30_fps_recording_becomes_a_25_fps_fake_camera_by_time() -> None:
+    """Frame k of the fake camera (at k / 25 s) is the source frame showing then."""
+    frames = list(screenshot_tool().frames_at_25_fps(iter(range(30)), 30.0))
+    assert len(frames) == 25 and [i for i, _ in frames] == list(range(25))
+    assert all(source == int(k / 25 * 30) for k, source in frames)
+    assert [source for _, source in screenshot_tool().frames_at_25_fps(iter(range(5)), 25.0)] == list(range(5))
+
+
 @pytest.fixture(scope="module")
 def playwright():
     if CHROMIUM is None:

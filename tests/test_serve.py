@@ -278,8 +278,12 @@ def test_a_client_that_vanishes_mid_stream_frees_its_state() -> None:
                 connection.send(frame_bytes(seq))
             connection.socket.shutdown(socket.SHUT_RDWR)  # no closing handshake: the process died
         assert wait_until(lambda: not server.streams)
-        gc.collect()
-        assert made and made[0]() is None
+
+        def collected() -> bool:  # the handler's frame may still be unwinding on the server thread
+            gc.collect()
+            return made[0]() is None
+
+        assert made and wait_until(collected)
 
 
 def test_a_token_is_checked_on_connect() -> None:

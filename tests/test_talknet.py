@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -300,6 +301,51 @@ def test_batchnorm_stays_frozen_in_training():
     before = bns[0].running_mean.clone()
     network(*random_inputs(frames=4))
     assert torch.equal(bns[0].running_mean, before)
+
+
+def batchnorms_of(network: torch.nn.Module) -> list[torch.nn.modules.batchnorm._BatchNorm]:
+    return [m for m in network.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+
+
+def test_batch_statistics_batchnorm_trains_its_statistics_and_inference_keeps_them():
+    network = TalkNet(TalkNetConfig.tiny(), batchnorm="batch").train()
+    norms = batchnorms_of(network)
+    assert norms and all(m.training for m in norms)
+    before = norms[0].running_mean.clone()
+    network(*random_inputs(frames=4))
+    assert not torch.equal(norms[0].running_mean, before)
+    trained = {name: buffer.clone() for name, buffer in network.named_buffers()}
+    network.eval()(*random_inputs(frames=4, seed=3))
+    assert all(torch.equal(trained[name], buffer) for name, buffer in network.named_buffers())
+
+
+def test_a_frozen_batchnorm_training_pass_is_causal_and_a_batch_statistics_one_is_not():
+    """Why "batch" is a recorded setting: its training passes let frame t see later frames."""
+    features, faces = random_inputs(frames=10)
+
+    def leak(batchnorm: str) -> float:
+        torch.manual_seed(0)
+        network = TalkNet(TalkNetConfig.tiny(), causal=True, batchnorm=batchnorm).train()
+        state = copy.deepcopy(network.state_dict())
+        outputs = []
+        for inputs in ((features, faces), future_perturbed(features, faces, 4)):
+            network.load_state_dict(state)
+            torch.manual_seed(1)  # the same dropout masks in both passes
+            outputs.append(network(*inputs)[:, :5])
+        return float((outputs[1] - outputs[0]).abs().max())
+
+    assert leak("frozen") < 1e-6
+    assert leak("batch") > 1e-4
+
+
+def test_an_unknown_backbone_option_is_one_line_naming_it():
+    from vapmodel.backbones import build_backbone
+
+    with pytest.raises(ValueError, match="no option 'freeze_batchnorm'"):
+        build_backbone("talknet", size="tiny", freeze_batchnorm=False)
+    with pytest.raises(ValueError, match="batchnorm 'live'"):
+        build_backbone("talknet", size="tiny", batchnorm="live")
+    assert build_backbone("talknet", size="tiny", batchnorm="batch").batchnorm == "batch"
 
 
 # ---------------------------------------------------------------- tiny config, MFCC, features

@@ -1,7 +1,7 @@
 """Screenshot of the live page (docs/live.md) on a synthetic session, as two devices in a room.
 
-    python tools/page_screenshot.py --checkpoint runs/demo --corpus demo/corpus --session 069 \
-        --start 10 --duration 14 --out docs/img/live-page.png
+    python tools/page_screenshot.py --checkpoint runs/demo --corpus demo/corpus --session 029 \
+        --start 24 --duration 14 --out docs/img/live-page.png
 
 Each speaker's video and audio of the session excerpt become the fake camera and
 microphone (Y4M and WAV) of its own headless chromium (the system one, through
@@ -22,6 +22,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -34,23 +35,25 @@ FAKE_RATE = 48000
 
 
 def fake_media(video: Path, audio: Path, folder: Path, start: float = 0.0, duration: float | None = None) -> tuple[Path, Path]:
-    """A recording (or its excerpt) as chromium's fake camera (Y4M, 4:2:0) and microphone (mono 16-bit WAV).
+    """A recording (or its excerpt) as chromium's fake camera (Y4M, 4:2:0, 25 fps) and
+    microphone (mono 16-bit WAV).
 
-    ``video`` must be 25 fps (the page sends what the camera delivers; chromium plays the
-    Y4M at its own rate); ``audio`` may be the same file (any rate, mixed to mono).
+    A video at another rate is resampled to 25 fps by time: output frame k (at k / 25 s)
+    is the source frame showing at that time. ``audio`` may be the same file (any rate,
+    mixed to mono).
     """
     y4m, wav = folder / f"{video.stem}.y4m", folder / f"{video.stem}.wav"
     first = round(start * FRAME_HZ)
     last = None if duration is None else first + round(duration * FRAME_HZ)
     with av.open(str(video)) as source, av.open(str(y4m), "w", format="yuv4mpegpipe") as target:
         stream = source.streams.video[0]
-        if stream.average_rate != FRAME_HZ:
-            sys.exit(f"{video}: {stream.average_rate} fps; the fake camera needs a {FRAME_HZ} fps video")
         out = target.add_stream("rawvideo", rate=FRAME_HZ)
         out.width, out.height, out.pix_fmt = stream.codec_context.width, stream.codec_context.height, "yuv420p"
-        for index, frame in enumerate(source.decode(stream)):
+        for index, frame in frames_at_25_fps(source.decode(stream), float(stream.average_rate)):
             if index >= first and (last is None or index < last):
-                for packet in out.encode(frame.reformat(format="yuv420p")):
+                picture = frame.reformat(format="yuv420p")
+                picture.pts, picture.time_base = index - first, Fraction(1, FRAME_HZ)
+                for packet in out.encode(picture):
                     target.mux(packet)
         for packet in out.encode():
             target.mux(packet)
@@ -61,6 +64,16 @@ def fake_media(video: Path, audio: Path, folder: Path, start: float = 0.0, durat
     end = None if duration is None else round((start + duration) * FAKE_RATE)
     sf.write(wav, samples[round(start * FAKE_RATE) : end], FAKE_RATE, subtype="PCM_16")
     return y4m, wav
+
+
+def frames_at_25_fps(frames: Iterator[av.VideoFrame], rate: float) -> Iterator[tuple[int, av.VideoFrame]]:
+    """(25 fps frame index, the source frame on screen at its time) from frames at ``rate`` fps."""
+    index = 0
+    for number, frame in enumerate(frames):
+        shown_until = (number + 1) / rate  # the source frame's end, by its number: decoders' pts may start late
+        while index / FRAME_HZ < shown_until - 1e-9:
+            yield index, frame
+            index += 1
 
 
 @contextmanager
@@ -95,7 +108,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--corpus", type=Path, required=True, help="a `vapdata synth` corpus (NoXi layout A)")
-    parser.add_argument("--session", required=True, help="its session number, e.g. 069 (a 25 fps one)")
+    parser.add_argument("--session", required=True, help="its session number, e.g. 029")
     parser.add_argument("--start", type=float, default=0.0, help="excerpt start, seconds")
     parser.add_argument("--duration", type=float, default=14.0, help="excerpt length, seconds")
     parser.add_argument("--out", type=Path, required=True)

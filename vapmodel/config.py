@@ -30,7 +30,7 @@ from vapdata.settings import (
     read_yaml,
     setting,
 )
-from vapmodel.backbone_names import BACKBONES
+from vapmodel.backbone_names import BACKBONE_OPTIONS, BACKBONES, BATCHNORM_MODES, unknown_option
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 DEFAULT_CONFIG = "talknet"
@@ -226,6 +226,7 @@ def validate(config: Config) -> None:
     """Every value in its range (:func:`~vapdata.settings.check_settings`), then the checks
     between settings: values that would only fail later, deep inside training."""
     check_settings(config)
+    check_backbone_options(config.backbone)
     m, d, e = config.model, config.data, config.eval
     checks = [
         (m.dim % m.heads == 0, "model.dim/model.heads", "model.dim must be a multiple of model.heads"),
@@ -238,6 +239,18 @@ def validate(config: Config) -> None:
     for ok, key, message in checks:
         if not ok:
             raise ConfigError(message, key=key)
+
+
+def check_backbone_options(backbone: BackboneConfig) -> None:
+    """A :class:`ConfigError` for an option the backbone does not take, or a bad ``batchnorm``."""
+    options = backbone.options
+    if (key := unknown_option(backbone.name, options)) is not None:
+        raise ConfigError(
+            f"backbone {backbone.name} has no option {key!r}; it takes size, causal, "
+            f"{', '.join(BACKBONE_OPTIONS[backbone.name])}", key=f"backbone.options.{key}")
+    if "batchnorm" in options and options["batchnorm"] not in BATCHNORM_MODES:
+        raise ConfigError(f"choose one of {', '.join(BATCHNORM_MODES)}, not {options['batchnorm']!r}",
+                          key="backbone.options.batchnorm")  # fmt: skip
 
 
 def require_pretrained_weights(config: Config) -> None:

@@ -32,6 +32,7 @@ from vapdata.constants import SAMPLES_PER_FRAME
 from vapdata.events import EVENT_TYPES, EventSamples, balance_events, event_samples, extract_events
 from vapdata.index import IndexEntry
 from vapdata.shards import Chunk
+from vapmodel.backbone_names import CAUSAL_TRAINING, training_setting
 from vapmodel.cache import CacheInfo, run_cache
 from vapmodel.config import Config
 from vapmodel.data import audio_channels_first
@@ -339,10 +340,14 @@ def tuning_source(
 
 
 def setting_of(model: MMVAP, config: Config) -> str:
-    """``causal``, or the non-causal setting with its fixed look-ahead."""
+    """``causal``, or the non-causal setting with its fixed look-ahead; and how it was trained
+    when its training passes were not causal."""
     if model.causal:
-        return "causal"
-    return f"non-causal (the paper's setting; outputs at t see a fixed {config.eval.lookahead_s:g} s of future)"
+        setting = "causal"
+    else:
+        setting = f"non-causal (the paper's setting; outputs at t see a fixed {config.eval.lookahead_s:g} s of future)"
+    training = training_setting(config.backbone.options)
+    return setting if training == CAUSAL_TRAINING else f"{setting}; {training}"
 
 
 def report_meta(
@@ -357,6 +362,7 @@ def report_meta(
         "run": str(Path(run_dir).resolve()), "weights": f"{weights}.safetensors", "shards": str(Path(shards_dir).resolve()),
         "split": split, "fold": fold, "sessions": [e.id for e in entries],
         "causal": model.causal, "setting": setting_of(model, config),
+        "training": training_setting(config.backbone.options),
         "lookahead_s": 0.0 if plan.lookahead is None else plan.lookahead / d.frame_hz,
         "modality": config.model.modality, "backbone": config.backbone.name,
         # thresholds of every event (the format `vapmodel predict` reads), and of the balanced protocol

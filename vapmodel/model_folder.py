@@ -29,6 +29,7 @@ from vapdata.build.config import BuildConfig, BuildConfigFile
 from vapdata.constants import BUILD_CONFIG_NAME, FRAME_HZ, SAMPLE_RATE
 from vapdata.fsutil import atomic_write_bytes
 from vapdata.index import read_index
+from vapmodel.backbone_names import CAUSAL_TRAINING, training_setting
 from vapmodel.runs import (
     CONFIG_FILE,
     MODEL_INFO,
@@ -132,6 +133,7 @@ def card_facts(folder: Path) -> dict[str, Any]:
     return {
         "name": folder.resolve().name, "config": config, "info": info, "live": live,
         "backbone": config["backbone"]["name"], "causal": bool(config["model"].get("causal", True)),
+        "training": training_setting(config["backbone"].get("options") or {}),
         "corpora": sorted({s.split("/")[0] for s in sessions}), "languages": training_languages(info, sessions),
         "reports": [(path.name, json.loads(path.read_text())) for path in sorted(folder.glob(EVAL_GLOB))],
         "model_folder": is_model_folder(folder),
@@ -210,7 +212,8 @@ def card_text(facts: dict[str, Any]) -> str:
         f"who will hold the floor in the next 0.6 s (`p_now`) and 0.6-2 s (`p_future`) and each "
         f"speaker's voice activity, every {1000 // FRAME_HZ} ms. Backbone `{facts['backbone']}`, "
         f"modality `{model.get('modality', 'av')}`, {'causal (no output uses later input)' if facts['causal'] else 'NON-causal (looks ahead; not for live use)'}, "
-        f"context limit {model.get('context_limit_s')} s, fine-tuning `{model.get('finetune')}`.",
+        f"context limit {model.get('context_limit_s')} s, fine-tuning `{model.get('finetune')}`"
+        + ("." if facts["training"] == CAUSAL_TRAINING else f"; {facts['training']}."),
         "",
         "## Intended use",
         "",

@@ -23,6 +23,7 @@ import numpy as np
 from vapdata.errors import InputError
 from vapdata.events import EVENT_TYPES
 from vapdata.fsutil import atomic_write_bytes
+from vapmodel.backbone_names import CAUSAL_TRAINING
 
 MISSING = "–"  # a cell without a number (no events of that type)
 SUMMARY_COLUMNS = ("accuracy", "f1", "balanced_accuracy", "tuned_f1", "balanced_f1")  # fold statistics of cv.summarise
@@ -251,6 +252,8 @@ def protocol_caption(sources: list[Source], protocol: Protocol) -> str:
     lookaheads = sorted({m.get("lookahead_s", 0.0) for m in metas if not m.get("causal")})
     non_causal = f"non-causal, fixed look-ahead {', '.join(f'{v:g}' for v in lookaheads)} s"
     setting = "causal" if causal == {True} else non_causal if causal == {False} else f"mixed: causal and {non_causal}"
+    trainings = sorted({m["training"] for m in metas if m.get("training", CAUSAL_TRAINING) != CAUSAL_TRAINING})
+    setting += "".join(f"; {training}" for training in trainings)
     folds = sorted({len(s.folds) for s in sources})
     return f"Protocol: {balance}; {threshold}; {setting} models; {'/'.join(map(str, folds))} fold(s)."
 

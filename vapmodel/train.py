@@ -296,6 +296,8 @@ def train(
     with warnings.catch_warnings():
         # the training stream starts where the step count says (VAPModule.data_position)
         warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch ended")
+        # eval mode in training is on purpose: BatchNorms (Backbone.batchnorm), frozen backbones
+        warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode")
         # weights_only: a checkpoint planted in the run directory cannot run code on resume
         trainer.fit(module, ckpt_path=str(ckpt) if ckpt else None, weights_only=True)
     if trainer.is_global_zero:

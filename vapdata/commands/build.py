@@ -88,8 +88,9 @@ SHORTHANDS = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vapdata.corpora import CORPORA
 
-    parser.add_argument("corpus", choices=CORPORA, help="which corpus the folder holds")
-    parser.add_argument("--root", type=existing_dir, required=True, help="corpus folder")
+    parser.add_argument("corpus", nargs="?", choices=CORPORA,
+                        help="which corpus the folder holds (needed unless --print-config)")
+    parser.add_argument("--root", type=existing_dir, default=None, help="corpus folder (needed unless --print-config)")
     parser.add_argument("--manifest", type=existing_file, default=None,
                         help="session manifest (CSV/JSON/YAML); needed for edr and dyadic")
     parser.add_argument("--out", default="shards", help="shard directory (created)")
@@ -183,12 +184,15 @@ def config_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from vapdata.build import build_corpus
-    from vapdata.corpora import discover
+    from vapdata.corpora import CORPORA, discover
 
     config = config_from_args(args)
     if args.print_config:
         print(settings_yaml(config), end="")
         return 0
+    if args.corpus is None or args.root is None:
+        raise CommandError(f"name the corpus and its folder: vapdata build {args.corpus or 'noxi'} --root DIR "
+                           f"(corpora: {', '.join(CORPORA)})")  # fmt: skip
     check_outputs(dirs={"--out": Path(args.out)})
     sessions = discover(args.corpus, args.root, args.manifest)
     if args.sessions:

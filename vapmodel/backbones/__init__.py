@@ -9,28 +9,37 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from vapmodel.backbone_names import BACKBONES
+from vapmodel.backbone_names import BACKBONE_OPTIONS, BACKBONES, unknown_option
 from vapmodel.backbones.base import Backbone
 from vapmodel.backbones.checkpoints import torchscript_allowed
 
 SIZES = ("tiny", "base")
 
 
-def _talknet(size: str, causal: bool, checkpoint: str | None = None) -> Backbone:
-    from vapmodel.backbones.talknet import TalkNet
+def _talknet(size: str, causal: bool, checkpoint: str | None = None, batchnorm: str = "frozen") -> Backbone:
+    from vapmodel.backbones.talknet import TalkNet, TalkNetConfig
 
     if checkpoint:
-        return TalkNet.from_pretrained(checkpoint, causal=causal)
-    return TalkNet.tiny(causal=causal) if size == "tiny" else TalkNet(causal=causal)
+        backbone = TalkNet.from_pretrained(checkpoint, causal=causal)
+        backbone.set_batchnorm(batchnorm)
+        return backbone
+    config = TalkNetConfig.tiny() if size == "tiny" else TalkNetConfig()
+    return TalkNet(config, causal=causal, batchnorm=batchnorm)
 
 
 def _cpc_resnet(
-    size: str, causal: bool, cpc_checkpoint: str | None = None, r3d_checkpoint: str | None = None
+    size: str,
+    causal: bool,
+    cpc_checkpoint: str | None = None,
+    r3d_checkpoint: str | None = None,
+    batchnorm: str = "frozen",
 ) -> Backbone:
     from vapmodel.backbones.cpc_resnet import CPCResNet, CPCResNetConfig
 
     config = CPCResNetConfig.tiny(causal) if size == "tiny" else CPCResNetConfig(causal=causal)
-    return CPCResNet.from_pretrained(cpc_checkpoint, r3d_checkpoint, config=config)
+    backbone = CPCResNet.from_pretrained(cpc_checkpoint, r3d_checkpoint, config=config)
+    backbone.set_batchnorm(batchnorm)
+    return backbone
 
 
 def _whisper_flamingo(size: str, causal: bool, **options) -> Backbone:
@@ -59,6 +68,8 @@ def build_backbone(
     """
     if name not in _FACTORIES:
         raise ValueError(f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)}")
+    if (key := unknown_option(name, options)) is not None:
+        raise ValueError(f"backbone {name} has no option {key!r}; it takes {', '.join(BACKBONE_OPTIONS[name])}")
     for key, value in options.items():
         if key.endswith("checkpoint") and value and not Path(value).exists():
             raise FileNotFoundError(f"{key} {value!r} does not exist")

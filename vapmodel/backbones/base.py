@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from torch import Tensor, nn
 
 from vapdata.constants import FRAME_HZ
+from vapmodel.backbone_names import BATCHNORM_MODES
 
 from .streaming import Stateful, StepState
 
@@ -39,10 +40,14 @@ class Backbone(Stateful, nn.Module):
     # Sub-modules added around the pretrained parts (fusion, projections): fully trainable
     # under LoRA, where everything else is frozen.
     new_modules: tuple[str, ...] = ()
-    # Keep BatchNorm layers in eval mode while training: batch statistics would mix
-    # samples and frames (future ones included, breaking causality), and the pretrained
-    # running statistics are what the weights expect.
-    freeze_batchnorm: bool = True
+    # How BatchNorm layers behave in training (BATCHNORM_MODES). "frozen": in eval mode,
+    # normalising with the running statistics as loaded (pretrained weights expect them),
+    # so a training pass stays causal. "batch": torch's usual training mode, for networks
+    # trained from scratch, which have no statistics to keep: each training pass normalises
+    # with its batch's statistics, which mix the batch's windows and later frames, so
+    # training is no longer strictly causal (inference always uses the running statistics
+    # and is). Runs record it (training_setting).
+    batchnorm: str = "frozen"
     # Whether every layer runs incrementally (vapmodel.backbones.streaming), so that
     # vapmodel.stream.StreamingPredictor can feed it one frame at a time.
     streams: bool = False
@@ -91,9 +96,16 @@ class Backbone(Stateful, nn.Module):
 
     def train(self, mode: bool = True) -> Backbone:
         super().train(mode)
-        if self.freeze_batchnorm:
+        if self.batchnorm == "frozen":
             keep_batchnorm_frozen(self)
         return self
+
+    def set_batchnorm(self, mode: str) -> None:
+        """Choose how BatchNorm behaves in training: "frozen" or "batch" (see :attr:`batchnorm`)."""
+        if mode not in BATCHNORM_MODES:
+            raise ValueError(f"batchnorm {mode!r}: choose one of {', '.join(BATCHNORM_MODES)}")
+        self.batchnorm = mode
+        self.train(self.training)
 
 
 def keep_batchnorm_frozen(module: nn.Module) -> None:

@@ -454,8 +454,9 @@ class _Head(nn.Module):
 class TalkNet(Backbone):
     """TalkNet-ASD backbone: (MFCC (B, 4T, 13), faces (B, T, 112, 112)) → (B, T, 256).
 
-    ``freeze_batchnorm`` (default, see :class:`Backbone`) keeps the BatchNorms in eval mode
-    while training, so the batch mixes neither samples nor future frames.
+    ``batchnorm`` (see :class:`Backbone`): "frozen" (default) keeps the BatchNorms in eval
+    mode while training, so the batch mixes neither samples nor future frames; "batch"
+    trains them the usual way, for a network trained from scratch.
     """
 
     lora_targets = (r"model\.(crossA2V|crossV2A|selfAV)\.self_attn",)
@@ -472,17 +473,17 @@ class TalkNet(Backbone):
         self,
         config: TalkNetConfig | None = None,
         causal: bool = True,
-        freeze_batchnorm: bool = True,
+        batchnorm: str = "frozen",
     ) -> None:
         super().__init__()
         self.config = config or TalkNetConfig()
         self.dim = self.config.dim
-        self.freeze_batchnorm = freeze_batchnorm
         self.model = _TalkNetModel(self.config, causal)
         self.lossAV = _Head(self.config.dim)
         self.lossA = _Head(self.config.stream_dim)
         self.lossV = _Head(self.config.stream_dim)
         self.set_causal(causal)
+        self.set_batchnorm(batchnorm)
 
     @classmethod
     def tiny(cls, causal: bool = True) -> TalkNet:

@@ -2,11 +2,14 @@
 # corpus (`vapdata demo --sessions 20 --minutes 2`) to follow its turn-taking cues
 # (docs/live.md#a-demo-model-that-has-learned). 4 epochs x 75 steps of batch 4 (300 steps,
 # 1200 windows of 4 s at a 2 s stride), lr 2e-3: the budget of tools/exp_modalities.py,
-# at which the audio-visual model beats audio-only on shift/hold. For the live page and
-# trying the toolkit out, not for results.
+# at which the audio-visual model beats audio-only on shift/hold. Trained from scratch, so
+# its BatchNorms learn batch statistics (batchnorm: batch; training passes are then not
+# strictly causal, inference is; every report and the model card say so,
+# docs/backbones.md#causal-mode-all-backbones). For the live page and trying the toolkit
+# out, not for results.
 backbone:
   name: talknet
-  options: {size: tiny}
+  options: {size: tiny, batchnorm: batch}
 model:
   dim: 32
   layers: 1
