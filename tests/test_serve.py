@@ -323,6 +323,7 @@ def test_the_serve_command_starts_and_answers(run_dir: Path) -> None:
             connection.send(frame_bytes(0))
             (answer,) = answers(connection, 1)
         assert hello["model"]["run"] == run_dir.name and hello["model"]["causal"]
+        assert hello["model"]["training"] == "causal training"  # batch-statistics BatchNorm would say so
         assert answer["frame"] == 0 and len(answer["p_now"]) == 2
     finally:
         server.terminate()

@@ -27,9 +27,10 @@ def unknown_option(name: str, options: dict) -> str | None:
     return next((key for key in options if key not in known), None)
 
 
-def training_setting(options: dict) -> str:
-    """Whether a run's training passes were causal, in words (recorded in its reports and card)."""
-    if options.get("batchnorm") == "batch":
+def training_setting(batchnorm: str | None) -> str:
+    """Whether training passes with this ``backbone.options.batchnorm`` were causal, in words
+    (recorded in a run's reports, its model card and the live hello)."""
+    if batchnorm == "batch":
         return ("trained with batch-statistics BatchNorm (backbone.options.batchnorm: batch): a training "
                 "pass normalised each frame with statistics that include later frames and other windows; "
                 "inference uses the running statistics")

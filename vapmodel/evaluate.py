@@ -346,7 +346,7 @@ def setting_of(model: MMVAP, config: Config) -> str:
         setting = "causal"
     else:
         setting = f"non-causal (the paper's setting; outputs at t see a fixed {config.eval.lookahead_s:g} s of future)"
-    training = training_setting(config.backbone.options)
+    training = training_setting(config.backbone.options.get("batchnorm"))
     return setting if training == CAUSAL_TRAINING else f"{setting}; {training}"
 
 
@@ -362,7 +362,7 @@ def report_meta(
         "run": str(Path(run_dir).resolve()), "weights": f"{weights}.safetensors", "shards": str(Path(shards_dir).resolve()),
         "split": split, "fold": fold, "sessions": [e.id for e in entries],
         "causal": model.causal, "setting": setting_of(model, config),
-        "training": training_setting(config.backbone.options),
+        "training": training_setting(config.backbone.options.get("batchnorm")),
         "lookahead_s": 0.0 if plan.lookahead is None else plan.lookahead / d.frame_hz,
         "modality": config.model.modality, "backbone": config.backbone.name,
         # thresholds of every event (the format `vapmodel predict` reads), and of the balanced protocol

@@ -133,7 +133,7 @@ def card_facts(folder: Path) -> dict[str, Any]:
     return {
         "name": folder.resolve().name, "config": config, "info": info, "live": live,
         "backbone": config["backbone"]["name"], "causal": bool(config["model"].get("causal", True)),
-        "training": training_setting(config["backbone"].get("options") or {}),
+        "training": training_setting((config["backbone"].get("options") or {}).get("batchnorm")),
         "corpora": sorted({s.split("/")[0] for s in sessions}), "languages": training_languages(info, sessions),
         "reports": [(path.name, json.loads(path.read_text())) for path in sorted(folder.glob(EVAL_GLOB))],
         "model_folder": is_model_folder(folder),

@@ -50,6 +50,7 @@ from websockets.exceptions import ConnectionClosed
 
 from vapdata.constants import CROP_SIZE, SAMPLES_PER_FRAME
 from vapdata.errors import UsageError
+from vapmodel.backbone_names import training_setting
 from vapmodel.frames import step_frame
 from vapmodel.protocol import (
     MAX_PICTURE_PIXELS,
@@ -366,6 +367,7 @@ def predictor_factory(run_dir: Path, weights: str = "best", threads: int = 1, en
         raise ServeError(str(error)) from None
     config = base.model.config
     info = {"model": {"run": Path(run_dir).name, "weights": weights, "causal": base.model.causal,
+                      "training": training_setting(base.model.backbone.batchnorm),
                       "modality": config.modality, "backbone": type(base.model.backbone).__name__}}  # fmt: skip
     return base.new_stream, info
 
