@@ -34,6 +34,7 @@ from live_server import (
     running_server,
     send_until_closed,
     stream_client_main,
+    wait_until,
 )
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
@@ -190,7 +191,7 @@ def test_abusive_picture_clients_only_delay_themselves() -> None:
         for thread in abusers:
             thread.start()
         try:
-            assert wait_until_true(lambda: len(sent) >= 2)
+            assert wait_until(lambda: len(sent) >= 2)
             loaded = np.median(round_trips_ms(ordinary, light, 50))
         finally:
             stop.set()
@@ -212,15 +213,6 @@ def test_a_client_flooding_costly_pictures_is_told_why_it_is_dropped() -> None:
         replies, closed = replies_until_closed(connection)
     assert replies[-1]["code"] == "too_fast" and "max_decode_share=0.001" in replies[-1]["message"]
     assert not [r for r in replies if r["type"] == "frame"] and closed.rcvd.code == 1008
-
-
-def wait_until_true(condition, timeout: float = TIMEOUT) -> bool:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 # --- malformed control messages and headers ---------------------------------------------
@@ -294,7 +286,7 @@ def test_a_message_over_the_size_limit_is_logged_with_its_close_reason(caplog) -
             connection.send(bytes(10_000))
             with pytest.raises(ConnectionClosed):
                 answers(connection, 1)
-        assert wait_until_true(lambda: not server.streams)
+        assert wait_until(lambda: not server.streams)
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert any("1009 (message too big)" in w and "4096 bytes" in w for w in warnings), warnings
 

@@ -21,10 +21,12 @@ BACKBONE_OPTIONS: dict[str, tuple[str, ...]] = {
 COMMON_OPTIONS = ("size", "causal")
 
 
-def unknown_option(name: str, options: dict) -> str | None:
-    """The first key of ``options`` that backbone ``name`` does not take, or None."""
+def unknown_option(name: str, options: dict) -> tuple[str, str] | None:
+    """The first key of ``options`` that backbone ``name`` does not take and the sentence
+    saying so, or None."""
     known = (*COMMON_OPTIONS, *BACKBONE_OPTIONS.get(name, ()))
-    return next((key for key in options if key not in known), None)
+    key = next((key for key in options if key not in known), None)
+    return None if key is None else (key, f"backbone {name} has no option {key!r}; it takes {', '.join(known)}")
 
 
 def training_setting(batchnorm: str | None) -> str:

@@ -30,7 +30,7 @@ from vapdata.settings import (
     read_yaml,
     setting,
 )
-from vapmodel.backbone_names import BACKBONE_OPTIONS, BACKBONES, BATCHNORM_MODES, unknown_option
+from vapmodel.backbone_names import BACKBONES, BATCHNORM_MODES, unknown_option
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 DEFAULT_CONFIG = "talknet"
@@ -244,10 +244,9 @@ def validate(config: Config) -> None:
 def check_backbone_options(backbone: BackboneConfig) -> None:
     """A :class:`ConfigError` for an option the backbone does not take, or a bad ``batchnorm``."""
     options = backbone.options
-    if (key := unknown_option(backbone.name, options)) is not None:
-        raise ConfigError(
-            f"backbone {backbone.name} has no option {key!r}; it takes size, causal, "
-            f"{', '.join(BACKBONE_OPTIONS[backbone.name])}", key=f"backbone.options.{key}")
+    if (unknown := unknown_option(backbone.name, options)) is not None:
+        key, message = unknown
+        raise ConfigError(message, key=f"backbone.options.{key}")
     if "batchnorm" in options and options["batchnorm"] not in BATCHNORM_MODES:
         raise ConfigError(f"choose one of {', '.join(BATCHNORM_MODES)}, not {options['batchnorm']!r}",
                           key="backbone.options.batchnorm")  # fmt: skip

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from vapmodel.backbone_names import BACKBONE_OPTIONS, BACKBONES, unknown_option
+from vapmodel.backbone_names import BACKBONES, unknown_option
 from vapmodel.backbones.base import Backbone
 from vapmodel.backbones.checkpoints import torchscript_allowed
 
@@ -68,8 +68,8 @@ def build_backbone(
     """
     if name not in _FACTORIES:
         raise ValueError(f"unknown backbone {name!r}; choose one of {', '.join(BACKBONES)}")
-    if (key := unknown_option(name, options)) is not None:
-        raise ValueError(f"backbone {name} has no option {key!r}; it takes {', '.join(BACKBONE_OPTIONS[name])}")
+    if (unknown := unknown_option(name, options)) is not None:
+        raise ValueError(unknown[1])
     for key, value in options.items():
         if key.endswith("checkpoint") and value and not Path(value).exists():
             raise FileNotFoundError(f"{key} {value!r} does not exist")
