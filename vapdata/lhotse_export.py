@@ -39,6 +39,7 @@ from vapdata.constants import (
 from vapdata.errors import InputError
 from vapdata.fsutil import atomic_output, atomic_write_bytes
 from vapdata.index import IndexEntry, read_index
+from vapdata.session import session_slug
 from vapdata.shards import FaceCodec, iter_session_frames
 from vapdata.shards.codecs import FaceVideoWriter, npy_bytes
 
@@ -87,7 +88,7 @@ def export_lhotse(shards_dir: Path, out_dir: Path, sessions: list[str] | None = 
             reused.append(entry.id)
         else:
             write_session_media(shards_dir, entry, media, codec)
-        recording = Recording.from_file(media.audio, recording_id=slug_of(entry))
+        recording = Recording.from_file(media.audio, recording_id=session_slug(entry.id))
         recordings.append(recording)
         supervisions += session_supervisions(entry, media, recording.duration)
     recording_set = RecordingSet.from_recordings(recordings)
@@ -108,10 +109,7 @@ def export_lhotse(shards_dir: Path, out_dir: Path, sessions: list[str] | None = 
 
 def selected_entries(shards_dir: Path, sessions: list[str] | None) -> list[IndexEntry]:
     """The index entries to export: all, or the listed session ids (unknown ids are an error)."""
-    try:
-        entries = read_index(shards_dir)
-    except FileNotFoundError as error:
-        raise LhotseExportError(str(error)) from None
+    entries = read_index(shards_dir)  # a MissingIndexError (an InputError) names the missing index
     if not sessions:
         return entries
     known = {e.id: e for e in entries}
@@ -127,11 +125,6 @@ def build_face_codec(shards_dir: Path) -> FaceCodec:
     return read_build_config(shards_dir).config.codec if has_config else FaceCodec()
 
 
-def slug_of(entry: IndexEntry) -> str:
-    """The session's file-name-safe id (as its shards are named)."""
-    return entry.id.replace("/", "-").replace(".", "_")
-
-
 def roles_of(entry: IndexEntry) -> tuple[str, str]:
     """The speakers' roles (expert/novice in NoXi), else the speaker keys a, b."""
     roles = entry.roles or SPEAKER_KEYS
@@ -139,7 +132,7 @@ def roles_of(entry: IndexEntry) -> tuple[str, str]:
 
 
 def session_media(out_dir: Path, entry: IndexEntry) -> SessionMedia:
-    slug = slug_of(entry)
+    slug = session_slug(entry.id)
     faces = [out_dir / "faces" / f"{slug}.{role}.mp4" for role in roles_of(entry)]
     masks = [path.with_suffix(".mask.npy") for path in faces]
     return SessionMedia(out_dir / "audio" / f"{slug}.flac", faces, masks, out_dir / "media" / f"{slug}.json")
@@ -187,7 +180,7 @@ def session_supervisions(entry: IndexEntry, media: SessionMedia, duration_s: flo
     """One supervision per VA segment and speaker (its channel), faces referenced in ``custom``."""
     from lhotse import SupervisionSegment
 
-    slug, roles = slug_of(entry), roles_of(entry)
+    slug, roles = session_slug(entry.id), roles_of(entry)
     out = []
     for channel, (key, role) in enumerate(zip(SPEAKER_KEYS, roles)):
         faces = {"path": str(media.faces[channel]), "mask": str(media.masks[channel]),

@@ -85,7 +85,7 @@ class Record:
         if not isinstance(data, dict):
             raise RecordError(f"{where}: expected a JSON object, got {type(data).__name__}")
         data = cls._upgraded(data, where)
-        hints = _field_hints(cls)
+        hints = field_hints(cls)
         known = set(hints) - ({cls.EXTRA} if cls.EXTRA else set())
         missing = sorted(known - set(data) - cls.OPTIONAL)
         if missing:
@@ -151,7 +151,9 @@ def plain(value: Any) -> Any:
 
 
 @functools.cache
-def _field_hints(cls: type) -> dict[str, Any]:
+def field_hints(cls: type) -> dict[str, Any]:
+    """The resolved type hint of each field of dataclass ``cls``, in field order (cached: do
+    not change the dict)."""
     hints = typing.get_type_hints(cls)
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 

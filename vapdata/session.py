@@ -12,6 +12,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
+def session_slug(session_id: str) -> str:
+    """A session id with '/' replaced, safe as a file name and a WebDataset key (no dots):
+    the name its shards and exported media carry."""
+    return session_id.replace("/", "-").replace(".", "_")
+
+
 @dataclass
 class Speaker:
     """One participant's files. Any path may be None: missing files are normal."""
@@ -51,7 +57,7 @@ class Session:
     @property
     def slug(self) -> str:
         """The id with '/' replaced, safe as a file name and a WebDataset key (no dots)."""
-        return self.id.replace("/", "-").replace(".", "_")
+        return session_slug(self.id)
 
     @property
     def has_media(self) -> bool:

@@ -34,6 +34,7 @@ from typing import Any, TypeVar
 import yaml
 
 from vapdata.errors import ConfigError
+from vapdata.records import field_hints
 
 T = TypeVar("T")
 
@@ -214,7 +215,7 @@ def build_settings(cls: type[T], data: Any, where: str = "") -> T:
     if not isinstance(data, dict):
         raise ConfigError(f"{where.rstrip('.') or 'settings'} must be a mapping, got {data!r}",
                           key=where.rstrip(".") or None)  # fmt: skip
-    hints = _hints(cls)
+    hints = field_hints(cls)
     unknown = sorted(set(data) - set(hints))
     if unknown:
         raise ConfigError(
@@ -223,11 +224,6 @@ def build_settings(cls: type[T], data: Any, where: str = "") -> T:
         )
     values = {name: _coerce(data[name], hints[name], f"{where}{name}") for name in data}
     return cls(**values)
-
-
-def _hints(cls: type) -> dict[str, Any]:
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
 
 def _coerce(value: Any, hint: Any, key: str) -> Any:

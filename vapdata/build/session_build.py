@@ -79,7 +79,6 @@ class SessionBuild:
         self.va = media.va(self.timeline.duration_s)
         self.va_segments = self.va.to_json()
         self.storage = ChunkStorage(min(config.layout.chunk_frames, self.timeline.n_frames))
-        self.speaking = self._va_frames()  # on the audio timeline, before any video shift
         self.offsets: list[OffsetEstimate] = []
         self.shifts = [0, 0]
         self._open_streams()
@@ -110,14 +109,18 @@ class SessionBuild:
             static = self._static_meta(len(spans))
             va_frames = self._va_frames()
             tracks = None if self.offsets else OffsetTracks(self.timeline.n_frames, self.config.crop)
+            tracked = 0  # frames [0, tracked) are in the tracks already (consecutive chunks overlap)
             bar = tqdm(spans, desc=self.session.id, unit="chunk", leave=False, disable=not progress)
             for span in bar:
                 chunk = self._read_chunk(span, va_frames, static)
-                if tracks is not None:
-                    tracks.add(span.start_frame, chunk.faces, chunk.mask, chunk.audio)
+                if tracks is not None and span.end_frame > tracked:
+                    new = max(tracked - span.start_frame, 0)
+                    tracks.add(span.start_frame + new, chunk.faces[:, new:], chunk.mask[new:],
+                               chunk.audio[:, new * SAMPLES_PER_FRAME :])
+                    tracked = span.end_frame
                 writer.write(encode_sample(chunk, self.config.codec))
             if tracks is not None:
-                self.offsets = tracks.estimates(self.speaking)
+                self.offsets = tracks.estimates(va_frames)
             for buffer in self.audio:
                 buffer.drain()  # read to the end so the level statistics cover the whole file
             face_stats = [f.stats() for f in self.faces]
@@ -191,7 +194,7 @@ class SessionBuild:
             end = min(start + self.storage.capacity_frames, n_frames)
             audio, present = self._take(start, end)
             tracks.add(start, self.storage.faces(end - start), present, audio)
-        return tracks.estimates(self.speaking)
+        return tracks.estimates(self._va_frames())  # on the audio timeline, before any video shift
 
     def _apply_shifts(self) -> None:
         """Timeline and streams reopened, each video delayed by its shift (frames)."""

@@ -133,7 +133,7 @@ class AudioReader:
             if tail.size:
                 yield tail.astype(np.float32, copy=False)
         if self._nonfinite:
-            self.warnings += (self._repair_warning(meter.frames),)
+            self.warnings += (self._repair_warning(meter.count),)
         self._stats = meter.stats(self.info, self.warnings)
 
     def _finite(self, source: np.ndarray, offset: int) -> np.ndarray:
@@ -149,9 +149,8 @@ class AudioReader:
             self._nonfinite += bad
         return clean
 
-    def _repair_warning(self, frames: int) -> str:
-        """The warning recorded for the non-finite samples set to 0, with their count."""
-        total = frames * (1 if self.channel is not None else self.info.channels)
+    def _repair_warning(self, total: int) -> str:
+        """The warning recorded for the non-finite samples set to 0, with their count of ``total`` read."""
         return (
             f"{self._name()}: {self._nonfinite} of {total} samples were not finite (NaN or inf), the "
             f"first at {self._first_nonfinite_s:.3f} s; set to 0 (silence): the file is damaged there"

@@ -55,11 +55,6 @@ class ChunkSpan:
     def end_s(self) -> float:
         return self.end_frame / self.frame_hz
 
-    def sample_range(self, sample_rate: int = SAMPLE_RATE) -> tuple[int, int]:
-        """Audio sample range of the chunk (exactly ``sample_rate / frame_hz`` per frame)."""
-        per_frame = samples_per_frame(sample_rate, self.frame_hz)
-        return self.start_frame * per_frame, self.end_frame * per_frame
-
 
 @dataclass(frozen=True)
 class ChunkLayout(Record):
