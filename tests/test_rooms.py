@@ -6,17 +6,14 @@ import json
 
 import numpy as np
 import pytest
-from live_server import EchoPredictor, serving
-from websockets.sync.client import connect
+from live_server import TIMEOUT, EchoPredictor, answers, client, frame_bytes, hello_of, serving
+from websockets.exceptions import ConnectionClosed
 
 from vapdata.constants import SAMPLES_PER_FRAME
 from vapmodel.frames import FrameInput
 from vapmodel.live_page import PageServer
-from vapmodel.protocol import encode_frame
 from vapmodel.rooms import JitterBuffer, Pending, joined_frame
 from vapmodel.serve import ServerLimits
-
-TIMEOUT = 10.0
 
 
 def item(seq: int, level: float = 0.0) -> Pending:
@@ -90,20 +87,15 @@ def room_url():
         yield f"ws://127.0.0.1:{port}"
 
 
-def frame_message(seq: int, level: float) -> bytes:
-    return encode_frame(seq, FrameInput(np.full((2, SAMPLES_PER_FRAME), level, np.float32)))
-
-
 def test_a_room_joins_two_clients_into_one_stream(room_url: str) -> None:
-    with connect(room_url + "/?room=call&speaker=a", open_timeout=TIMEOUT, proxy=None) as a, \
-            connect(room_url + "/?room=call&speaker=b", open_timeout=TIMEOUT, proxy=None) as b:  # fmt: skip
+    with client(room_url + "/?room=call&speaker=a") as a, client(room_url + "/?room=call&speaker=b") as b:
         hellos = [json.loads(c.recv(timeout=TIMEOUT)) for c in (a, b)]
         assert [h["room"]["speaker"] for h in hellos] == ["a", "b"] and hellos[0]["room"]["buffer_ms"] == 200
         for seq in range(5):
-            a.send(frame_message(seq, 0.5))
-            b.send(frame_message(1000 + seq, 0.25))
-        got = [[json.loads(c.recv(timeout=TIMEOUT)) for _ in range(5)] for c in (a, b)]
-        with connect(room_url + "/?room=call&speaker=b", open_timeout=TIMEOUT, proxy=None) as third:
+            a.send(frame_bytes(seq, 0.5))
+            b.send(frame_bytes(1000 + seq, 0.25))
+        got = [answers(c, 5) for c in (a, b)]
+        with client(room_url + "/?room=call&speaker=b") as third:
             refusal = json.loads(third.recv(timeout=TIMEOUT))
     assert refusal["code"] == "seat_taken"
     for answer_a, answer_b in zip(*got):
@@ -114,24 +106,38 @@ def test_a_room_joins_two_clients_into_one_stream(room_url: str) -> None:
 
 
 def test_a_bad_room_or_a_full_server_is_refused(room_url: str) -> None:
-    with connect(room_url + "/?room=no%20spaces&speaker=a", open_timeout=TIMEOUT, proxy=None) as bad:
+    with client(room_url + "/?room=no%20spaces&speaker=a") as bad:
         assert json.loads(bad.recv(timeout=TIMEOUT))["code"] == "bad_room"
-    with connect(room_url + "/?room=r&speaker=c", open_timeout=TIMEOUT, proxy=None) as bad:
+    with client(room_url + "/?room=r&speaker=c") as bad:
         assert json.loads(bad.recv(timeout=TIMEOUT))["code"] == "bad_room"
-    with connect(room_url + "/?room=r1&speaker=a", proxy=None) as one, connect(room_url + "/?room=r2&speaker=a", proxy=None) as two, \
-            connect(room_url, proxy=None) as three, connect(room_url + "/?room=r3&speaker=a", proxy=None) as four:  # fmt: skip
+    with client(room_url + "/?room=r1&speaker=a") as one, client(room_url + "/?room=r2&speaker=a") as two, \
+            client(room_url) as three, client(room_url + "/?room=r3&speaker=a") as four:  # fmt: skip
         for c in (one, two, three):
             assert json.loads(c.recv(timeout=TIMEOUT))["type"] == "hello"
         assert json.loads(four.recv(timeout=TIMEOUT))["code"] == "server_full"
 
 
+def test_room_seats_count_against_the_client_limit(room_url: str) -> None:
+    """Room seats and plain clients share max_clients (3 here): with every slot taken by seats,
+    a plain client is refused."""
+    with client(room_url + "/?room=r1&speaker=a") as one, client(room_url + "/?room=r1&speaker=b") as two, \
+            client(room_url + "/?room=r2&speaker=a") as three:  # fmt: skip
+        for c in (one, two, three):
+            assert hello_of(c)["room"]["name"] in ("r1", "r2")
+        with client(room_url) as plain:
+            refusal = json.loads(plain.recv(timeout=TIMEOUT))
+            with pytest.raises(ConnectionClosed) as closed:
+                plain.recv(timeout=TIMEOUT)
+        assert refusal["code"] == "server_full" and closed.value.rcvd.code == 1013
+
+
 def test_crops_are_refused_in_a_room_and_the_stream_goes_on(room_url: str) -> None:
     faces = np.zeros((2, 112, 112), np.uint8)
-    with connect(room_url + "/?room=solo&speaker=b", open_timeout=TIMEOUT, proxy=None) as b:
+    with client(room_url + "/?room=solo&speaker=b") as b:
         b.recv(timeout=TIMEOUT)
-        b.send(encode_frame(7, FrameInput(np.zeros((2, SAMPLES_PER_FRAME), np.float32), faces)))
-        b.send(frame_message(8, 0.5))
-        error, answer = (json.loads(b.recv(timeout=TIMEOUT)) for _ in range(2))
+        b.send(frame_bytes(7, 0.0, faces=faces))
+        b.send(frame_bytes(8, 0.5))
+        error, answer = answers(b, 2)
     assert error["code"] == "bad_message" and error["seq"] == 7 and "camera frames" in error["message"]
     assert answer["seq"] == 8 and answer["p_now"] == pytest.approx([0.0, 0.5])  # alone: stepped at once
 

@@ -50,7 +50,9 @@ def fake_media(video: Path, audio: Path, folder: Path, start: float = 0.0, durat
         out = target.add_stream("rawvideo", rate=FRAME_HZ)
         out.width, out.height, out.pix_fmt = stream.codec_context.width, stream.codec_context.height, "yuv420p"
         for index, frame in frames_at_25_fps(source.decode(stream), float(stream.average_rate)):
-            if index >= first and (last is None or index < last):
+            if last is not None and index >= last:
+                break  # the excerpt is written: decode no further
+            if index >= first:
                 picture = frame.reformat(format="yuv420p")
                 picture.pts, picture.time_base = index - first, Fraction(1, FRAME_HZ)
                 for packet in out.encode(picture):

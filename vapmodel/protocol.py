@@ -243,10 +243,7 @@ def _crops_from(pictures: tuple[bytes, bytes]) -> tuple[np.ndarray, np.ndarray]:
             check_picture(picture, f"crop {key}", CROP_SIZE * CROP_SIZE, exact=(CROP_SIZE, CROP_SIZE))
     for index, (picture, key) in enumerate(zip(pictures, "AB")):
         if picture:
-            crop = _decode_gray(picture, f"crop {key}")
-            if crop.shape != (CROP_SIZE, CROP_SIZE):  # an EXIF rotation the header does not show
-                raise ProtocolError(f"crop {key} is {crop.shape[1]}x{crop.shape[0]}, expected {CROP_SIZE}x{CROP_SIZE}")
-            faces[index] = crop
+            faces[index] = _decode_gray(picture, f"crop {key}")  # 112x112 as its header said (EXIF turns keep a square)
     return faces, np.array([bool(p) for p in pictures])
 
 

@@ -42,6 +42,7 @@ from vapmodel.serve import (
     RESET,
     ClientStream,
     _fail,
+    _log_drop,
 )
 from vapmodel.stream import N_SPEAKERS
 
@@ -249,16 +250,13 @@ class Rooms:
         self.server, self.depth = server, depth
         self.rooms: dict[str, Room] = {}
 
-    def seats_taken(self) -> int:
-        return sum(c is not None for room in self.rooms.values() for c in room.connections)
-
     async def handler(self, connection: ServerConnection, name: str, speaker: str) -> None:
         """One seat of a room, from hello to disconnect."""
         server, limits = self.server, self.server.limits
         if not ROOM_NAME.fullmatch(name) or speaker not in SPEAKER_KEYS:
             await _fail(connection, "bad_room", "room needs a name of 1-64 letters, digits, _ or - and speaker=a or b", CLOSE_POLICY)
             return
-        if len(server.streams) + self.seats_taken() >= limits.max_clients:
+        if len(server.streams) >= limits.max_clients:  # room seats count among the server's streams
             await _fail(connection, "server_full", f"{limits.max_clients} clients already", CLOSE_TRY_LATER)
             return
         seat = SPEAKER_KEYS.index(speaker)
@@ -269,18 +267,19 @@ class Rooms:
             return
         self.rooms[name] = room
         stream = ClientStream(None, limits, str(connection.remote_address))
+        server.streams.add(stream)
         room.join(seat, connection, stream)
         log.info("client %s joined room %s as speaker %s", stream.peer, name, speaker)
         seating = asyncio.create_task(self._seat(connection, room, seat, stream))
         try:
-            hello = json.loads(server.hello(room.predictor))
-            await connection.send(json.dumps({**hello, "room": room.info(seat)}))
+            await connection.send(server.hello(room.predictor, room=room.info(seat)))
             await server._receive(connection, stream, seating)
-        except ConnectionClosed:
-            pass
+        except ConnectionClosed as closed:
+            _log_drop(stream.peer, closed)
         finally:
             seating.cancel()
             await asyncio.gather(seating, return_exceptions=True)
+            server.streams.discard(stream)
             if await room.leave(seat):
                 self.rooms.pop(name, None)
             log.info("client %s left room %s (%d room frames)", stream.peer, name, room.frames)

@@ -229,12 +229,13 @@ class StreamServer:
         self.info = info or {}
         self.streams: set[ClientStream] = set()
 
-    def hello(self, predictor: Any) -> str:
-        """The first message of every connection: formats, rates and limits the client must keep."""
+    def hello(self, predictor: Any, **extra: Any) -> str:
+        """The first message of every connection: formats, rates and limits the client must keep
+        (``extra``: more keys, last, such as a room seat's ``room``)."""
         return json.dumps({
             "type": "hello", "protocol": PROTOCOL_VERSION, "frame_hz": predictor.frame_hz,
             "samples_per_frame": SAMPLES_PER_FRAME, "crop_size": CROP_SIZE,
-            "context_frames": predictor.context_frames, "limits": asdict(self.limits), **self.info,
+            "context_frames": predictor.context_frames, "limits": asdict(self.limits), **self.info, **extra,
         })  # fmt: skip
 
     def process_request(self, connection: ServerConnection, request: Any) -> Any:

@@ -319,8 +319,7 @@ class Session {
     this.capture = new Capture(display);
     this.socket = null;
     this.seq = 0;
-    this.sentAt = new Map();
-    this.sizes = new Map(); // seq -> the sent pictures' sizes, to draw the face boxes
+    this.inFlight = new Map(); // seq -> {sentAt, sizes}: when it was sent, its pictures' sizes (face boxes)
     this.maxInFlight = 12;
     this.chain = Promise.resolve();
     this.encoding = 0;
@@ -386,21 +385,19 @@ class Session {
 
   onMessage(message) {
     if (message.type === "frame") {
-      const sent = message.seq === null ? undefined : this.sentAt.get(message.seq);
-      const rtt = sent === undefined ? null : performance.now() - sent;
-      this.sentAt.delete(message.seq);
-      this.drawBoxes(message);
+      const sent = message.seq === null ? undefined : this.inFlight.get(message.seq);
+      const rtt = sent === undefined ? null : performance.now() - sent.sentAt;
+      this.inFlight.delete(message.seq);
+      this.drawBoxes(message, sent && sent.sizes);
       this.display.answer(message, rtt);
     } else if (message.type === "error") {
-      this.sentAt.delete(message.seq);
+      this.inFlight.delete(message.seq);
       if (message.fatal) this.fail(`server: ${message.message} (${message.code})`);
       else if (message.code !== "late") this.display.say(`server: ${message.message}`, true);
     }
   }
 
-  drawBoxes(answer) {
-    const sizes = this.sizes.get(answer.seq);
-    this.sizes.delete(answer.seq);
+  drawBoxes(answer, sizes) {
     SPEAKERS.forEach((key, i) => {
       const canvas = $(`#speaker-${key} canvas.overlay`);
       const g = canvas.getContext("2d");
@@ -421,7 +418,7 @@ class Session {
 
   onAudioFrame(pcm) {
     if (!this.socket || this.socket.readyState !== WebSocket.OPEN) return;
-    if (this.sentAt.size + this.encoding >= this.maxInFlight) {
+    if (this.inFlight.size + this.encoding >= this.maxInFlight) {
       this.display.skipped += 1; // the server is behind: skip rather than be dropped for flooding
       return;
     }
@@ -433,8 +430,7 @@ class Session {
       const shots = await pictures;
       this.encoding -= 1;
       if (this.socket.readyState !== WebSocket.OPEN) return;
-      this.sizes.set(seq, shots.map((p) => (p ? p.size : null)));
-      this.sentAt.set(seq, performance.now());
+      this.inFlight.set(seq, { sentAt: performance.now(), sizes: shots.map((p) => (p ? p.size : null)) });
       this.socket.send(frameMessage(seq, pcm, shots));
       this.display.sent += 1;
     }).catch((error) => this.fail(`sending a frame failed: ${error.message}`));
