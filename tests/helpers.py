@@ -2,11 +2,14 @@
 
 No test module imports another; what two of them need lives here: fixture VA, fake media
 and sessions for the build, test shards of random sessions, a tiny test backbone, the
-small training overrides, and lossless video writers.
+small training overrides, lossless video writers, streaming and BatchNorm helpers, the
+tools/ scripts as modules, and the one-line error check of the CLI.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import json
 from dataclasses import dataclass
 from fractions import Fraction
@@ -14,6 +17,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+import pytest
 import soundfile as sf
 import torch
 import torch.nn.functional as F
@@ -52,6 +56,7 @@ from vapmodel.config import load_config
 from vapmodel.model import build_model
 from vapmodel.runs import RunInfo, save_weights, write_run_files
 
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
 MS = Fraction(1, 1000)  # presentation-time unit of the test videos
 # Small training settings for tests on write_test_shards (seconds per run on a CPU)
 OVERRIDES = [
@@ -329,13 +334,13 @@ class FrameConvBackbone(Backbone):
         self.audio_conv = nn.Conv1d(4, 8, kernel_size=3)
         self.face_conv = nn.Conv1d(16, 8, kernel_size=3)
 
-    def features(self, audio: Tensor, faces: Tensor) -> dict[str, Tensor]:
+    def features(self, audio: Tensor, faces: Tensor, state: StepState | None = None) -> dict[str, Tensor]:
         frames = audio.unflatten(-1, (-1, SAMPLES_PER_FRAME))  # (B, T, 640)
         audio_feat = frames.unflatten(-1, (4, -1)).pow(2).mean(-1)  # (B, T, 4)
         small = F.adaptive_avg_pool2d(faces.float() / 255.0, 4).flatten(2)  # (B, T, 16)
         return {"audio": audio_feat, "video": small}
 
-    def encode(self, audio: Tensor, video: Tensor) -> Tensor:
+    def encode(self, audio: Tensor, video: Tensor, state: StepState | None = None) -> Tensor:
         pad = (2, 0) if self.causal else (1, 1)
         a = self.audio_conv(F.pad(audio.transpose(1, 2), pad))
         v = self.face_conv(F.pad(video.transpose(1, 2), pad))
@@ -432,3 +437,45 @@ def stream_calls(module: nn.Module, calls: list[tuple]) -> list:
             state = carry.result()
     return outputs
 
+
+def in_chunks(module: nn.Module, x: Tensor, sizes: list[int], dim: int = -1, out_dim: int | None = None) -> Tensor:
+    """``module`` fed ``x`` chunk by chunk along ``dim`` in one stream (:func:`stream_calls`), the
+    outputs concatenated along ``out_dim`` (``dim`` unless given)."""
+    starts = [sum(sizes[:i]) for i in range(len(sizes))]
+    assert sum(sizes) == x.shape[dim]
+    outputs = stream_calls(module, [(x.narrow(dim, start, size),) for start, size in zip(starts, sizes)])
+    return torch.cat(outputs, dim if out_dim is None else out_dim)
+
+
+# --- BatchNorm -----------------------------------------------------------------------------
+
+
+def batchnorms(module: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
+    return [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
+def randomise_batchnorm_statistics(model: nn.Module, generator: torch.Generator, scale: float) -> None:
+    """Running statistics far from the initial ones (so that folding them matters): means
+    ``scale`` * N(0, 1), variances U(0.5, 1.5), drawn from ``generator`` module by module."""
+    for norm in batchnorms(model):
+        norm.running_mean.copy_(torch.randn(norm.running_mean.shape, generator=generator) * scale)
+        norm.running_var.copy_(torch.rand(norm.running_var.shape, generator=generator) + 0.5)
+
+
+# --- tools and the command line --------------------------------------------------------------
+
+
+@functools.cache
+def tool_module(name: str):
+    """tools/``name``.py (a script, not a module of the package) as a module, loaded once."""
+    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    """What a refused command wrote to stderr, stripped: one line (a single newline), no traceback."""
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    return err.strip()

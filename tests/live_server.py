@@ -5,16 +5,15 @@ and client calls that always time out, so a broken server fails a test instead o
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import json
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+from helpers import tool_module
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -24,7 +23,6 @@ from vapmodel.protocol import encode_frame
 from vapmodel.serve import ServerLimits, StreamServer
 
 TIMEOUT = 10.0
-REPO = Path(__file__).resolve().parents[1]
 
 
 class EchoPredictor:
@@ -135,7 +133,4 @@ def wait_until(condition, timeout: float = TIMEOUT) -> bool:
 
 def stream_client_main():
     """``main`` of tools/stream_client.py (a script, not a module of the package)."""
-    spec = importlib.util.spec_from_file_location("stream_client", REPO / "tools" / "stream_client.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.main
+    return tool_module("stream_client").main

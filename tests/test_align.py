@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import FAST, FakeFace, FakeMedia, FakeVA, make_session
+from helpers import FAST, FakeFace, FakeMedia, FakeVA, make_session, runs
 
 from vapdata.align import (
     MAX_LAG_S,
@@ -160,7 +160,7 @@ class TalkingMedia(FakeMedia):
 
     def va(self, duration_s):
         """Each speaker's VA where its own audio envelope carries speech (the build uses it)."""
-        return FakeVA(tuple(_segments(envelope > 0.2) for envelope in self.envelopes))
+        return FakeVA(tuple([(s / 25, e / 25) for s, e in runs(envelope > 0.2)] for envelope in self.envelopes))
 
     def audio_blocks(self, speaker):
         noise = np.random.default_rng(speaker).normal(0, 1, len(self.envelopes[speaker]) * 640)
@@ -178,12 +178,6 @@ class TalkingMedia(FakeMedia):
             crop[row - 5 : row + 6, col - 20 : col + 21] = 150 - 100 * self.mouths[speaker][index + shift]
             frames.append(FakeFace(crop, True, (0.0, 0.0, 100.0, 100.0)))
         return frames
-
-
-def _segments(talking: np.ndarray) -> list[tuple[float, float]]:
-    """(start_s, end_s) of each run of True frames."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], talking.astype(int), [0]])))
-    return [(start / 25, end / 25) for start, end in zip(edges[::2], edges[1::2])]
 
 
 class FaceFrames(list):

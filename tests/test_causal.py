@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import stream_calls
+from helpers import in_chunks
 from torch import nn
 
 from vapmodel.backbones.causal import (
@@ -155,13 +155,6 @@ def test_set_causal_switches_every_block():
 
 
 # ---------------------------------------------------------------- bounded and incremental
-
-
-def in_chunks(module: nn.Module, x: torch.Tensor, sizes: list[int], dim: int = -1) -> torch.Tensor:
-    """``module`` fed ``x`` chunk by chunk along ``dim`` in one stream."""
-    starts = [sum(sizes[:i]) for i in range(len(sizes))]
-    assert sum(sizes) == x.shape[dim]
-    return torch.cat(stream_calls(module, [(x.narrow(dim, start, size),) for start, size in zip(starts, sizes)]), dim)
 
 
 def test_windowed_mean_and_max_see_the_last_window_only():

@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 import soxr
 import torch
-from helpers import write_session_shards
+from helpers import batchnorms, randomise_batchnorm_statistics, write_session_shards
 
 from vapdata.constants import SAMPLE_RATE, SAMPLES_PER_FRAME
 from vapdata.events import EVENT_TYPES
 from vapdata.faces import iter_face_crops
 from vapdata.media.video import TimelineStream
+from vapdata.shards import file_sha256
 from vapmodel.cli import main
 from vapmodel.config import load_config
 from vapmodel.engine import (
@@ -24,9 +25,8 @@ from vapmodel.engine import (
     EngineError,
     EngineInfo,
     OnnxFrontend,
-    file_sha256,
     load_engine,
-    tensors_sha256,
+    model_sha256,
 )
 from vapmodel.metrics import FIXED_THRESHOLD
 from vapmodel.model import MMVAP, build_model, compute_losses
@@ -43,10 +43,6 @@ CHUNKS = (1, 7, 25, 50)
 CLIP_FRAMES = 75  # a GRID clip: 3 s
 
 
-def batchnorms(model: torch.nn.Module) -> list[torch.nn.modules.batchnorm._BatchNorm]:
-    return [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-
-
 def save_run(run_dir: Path, model: MMVAP, config) -> Path:
     write_run_files(run_dir, config, RunInfo(shards=None, causal=model.causal))
     save_weights(model, run_dir / "best.safetensors")
@@ -58,10 +54,7 @@ def random_run(run_dir: Path, seed: int) -> Path:
     torch.manual_seed(seed)
     config = load_config("tiny", TINY)
     model = build_model(config).eval()
-    gen = torch.Generator().manual_seed(seed + 3)
-    for norm in batchnorms(model):
-        norm.running_mean.copy_(torch.randn(norm.running_mean.shape, generator=gen) * 0.5)
-        norm.running_var.copy_(torch.rand(norm.running_var.shape, generator=gen) + 0.5)
+    randomise_batchnorm_statistics(model, torch.Generator().manual_seed(seed + 3), 0.5)
     return save_run(run_dir, model, config)
 
 
@@ -148,8 +141,8 @@ def test_engine_json_records_precision_hashes_calibration_and_accuracy(run_dir: 
     assert (raw["format_version"], raw["engine_format"], raw["precision"], raw["opset"]) == (1, "onnx", "fp32", 17)
     model, _, _ = load_run(run_dir)
     assert info.weights_sha256 == file_sha256(run_dir / "best.safetensors")
-    assert info.model_sha256 == tensors_sha256(model)
-    assert info.frontend_sha256 == tensors_sha256(model, info.frontend) != info.model_sha256
+    assert info.model_sha256 == model_sha256(model)
+    assert info.frontend_sha256 == model_sha256(model, info.frontend) != info.model_sha256
     assert info.backbone == "TalkNet" and info.weights == "best"
     assert [(p.name, p.precision, p.int8_cosine) for p in info.parts] == [
         ("visual_stem", "fp32", None), ("visual_resnet", "fp32", None), ("audio_encoder", "fp32", None)]

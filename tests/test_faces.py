@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from helpers import expected_sources, write_gray_video
+from helpers import expected_sources, tool_module, write_gray_video
 
 from vapdata.build.config import BuildConfig, BuildConfigFile
 from vapdata.faces import (
@@ -447,15 +447,6 @@ def test_grid_face_hidden_in_a_30fps_video(grid_dir, tmp_path):
 # --- mediapipe (only where it is installed: /work/venv-mp, not CI's main venv) --------
 
 
-def calibration_tool():
-    """tools/calibrate_crops.py as a module (it holds the face-mesh measurement)."""
-    path = Path(__file__).resolve().parents[1] / "tools" / "calibrate_crops.py"
-    spec = importlib.util.spec_from_file_location("calibrate_crops", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 # medians measured by tools/calibrate_crops.py (docs/build.md "Crop geometry"):
 # iod, eye row, mouth row, chin row (fractions of the crop side)
 MEASURED = {
@@ -468,7 +459,7 @@ MEASURED = {
 
 @pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="needs mediapipe")
 def test_preset_geometry_remeasured_with_the_face_mesh(grid_dir):
-    tool = calibration_tool()
+    tool = tool_module("calibrate_crops")  # it holds the face-mesh measurement
     mesh = tool.face_mesh()
     clips = grid_clips(grid_dir)
     landmarks = {c.name: tool.clip_landmarks(c, mesh) for c in clips}

@@ -12,7 +12,7 @@ import tarfile
 from pathlib import Path
 
 import pytest
-from helpers import OVERRIDES, write_split_shards
+from helpers import OVERRIDES, one_line_error, write_split_shards
 
 from vapdata.index import read_index
 from vapdata.shards import ShardFormatError
@@ -54,12 +54,6 @@ def train_args(shards: Path, cache: Path, run: Path) -> list[str]:
 def cache_args(shards: Path, cache: Path, *extra: str) -> list[str]:
     return ["cache", "--shards", str(shards), "--config", "tiny", "--out", str(cache), "--dtype", "float32",
             "--no-progress", *sets(*LORA), *extra]  # fmt: skip
-
-
-def one_line_error(capsys: pytest.CaptureFixture) -> str:
-    error = capsys.readouterr().err
-    assert error.count("\n") == 1, error
-    return error
 
 
 def flip_member_bytes(shard: Path, suffix: str) -> None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from helpers import one_line_error
 
 from vapdata.cli import main as vapdata_main
 from vapmodel.cli import main as vapmodel_main
@@ -27,12 +28,6 @@ BUILD_FILES = {
     "range": ("chunk_s: 16\nface_lookahead: -2\n", ["range.yaml: face_lookahead must be >= 0, got -2"]),
     "list": ("- 1\n", ["list.yaml must hold a mapping"]),
 }
-
-
-def one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    return err
 
 
 @pytest.fixture()

@@ -72,8 +72,8 @@ def png_of_zeros(width: int, height: int) -> bytes:
 
 def camera_message(seq: int, picture_a: bytes, picture_b: bytes = b"") -> bytes:
     """A kind-3 frame message carrying these encoded pictures as they are."""
-    header = encode_frame(seq, FrameInput(SILENCE, frames=(None, None)))[: -struct.calcsize("<II")]
-    return header[:4] + bytes([3]) + header[5:] + struct.pack("<II", len(picture_a), len(picture_b)) + picture_a + picture_b
+    header = encode_frame(seq, FrameInput(SILENCE, frames=(None, None)))[: -struct.calcsize("<II")]  # kind 3
+    return header + struct.pack("<II", len(picture_a), len(picture_b)) + picture_a + picture_b
 
 
 @pytest.fixture(scope="module")

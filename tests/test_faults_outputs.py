@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
-from helpers import write_tiny_run
+from helpers import one_line_error, write_tiny_run
 
 from vapdata.cli import main as vapdata_main
 from vapdata.constants import SAMPLE_RATE
@@ -33,12 +33,6 @@ def wav(tmp_path_factory: pytest.TempPathFactory) -> Path:
     noise = np.random.default_rng(0).normal(0, 0.1, (SAMPLE_RATE, 2))
     sf.write(path, noise, SAMPLE_RATE, subtype="PCM_16")
     return path
-
-
-def one_line_error(capsys: pytest.CaptureFixture) -> str:
-    error = capsys.readouterr().err
-    assert error.count("\n") == 1, error
-    return error
 
 
 def test_predict_outputs_that_collide_or_cannot_be_written_are_refused_before_predicting(

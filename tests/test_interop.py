@@ -13,6 +13,7 @@ import yaml
 from helpers import (
     OVERRIDES,
     FrameConvBackbone,
+    runs,
     write_split_shards,
     write_test_shards,
     write_tiny_run,
@@ -113,8 +114,7 @@ def test_annotation_files_hold_exactly_the_listed_moments(table: PredictionTable
     assert set(eaf) == set(grid) == {f"{r} {k}" for r in ROLES for k in [*RULES, "VA"]}
     assert tier_moments(eaf, ROLES) == tier_moments(grid, ROLES) == expected
     for speaker, role in enumerate(ROLES):  # VA tiers: the stretches the model's VA is on (0.95 vs 0.05)
-        frames = np.flatnonzero(np.diff(np.concatenate([[0], table.va[:, speaker] > 0.5, [0]]).astype(int)))
-        spans = [(a / 25, b / 25) for a, b in zip(frames[::2], frames[1::2])]
+        spans = [(s / 25, e / 25) for s, e in runs(table.va[:, speaker] > 0.5)]
         for tiers in (eaf, grid):
             assert [(round(s, 3), round(e, 3)) for s, e, _ in tiers[f"{role} VA"]] == spans
 

@@ -198,7 +198,7 @@ class ConvBackbone(Backbone):
         )
         self.proj = nn.Linear(4, 3)
 
-    def encode(self, x: torch.Tensor) -> torch.Tensor:  # (B, 1, T, F) -> (B, T, 3)
+    def encode(self, x: torch.Tensor, state=None) -> torch.Tensor:  # (B, 1, T, F) -> (B, T, 3)
         return self.proj(self.encoder(x).mean(dim=3).transpose(1, 2))
 
 

@@ -7,7 +7,6 @@ skip without chromium, playwright or the fixtures.
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import shutil
 import urllib.request
@@ -17,16 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import write_tiny_run
-from live_server import serving
+from helpers import tool_module, write_tiny_run
+from live_server import TIMEOUT, client, serving
 
 from vapmodel.live_page import CONTENT_SECURITY_POLICY, PageServer
 from vapmodel.predicted_events import MomentTracker
 from vapmodel.serve import ServerLimits
 from vapmodel.stream import StreamingPredictor
 
-TIMEOUT = 10.0
-REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 THRESHOLDS = dict.fromkeys(("shift_hold", "short_long", "shift_prediction", "backchannel_prediction"), 0.5)
 
@@ -69,16 +66,15 @@ def test_the_page_files_come_with_a_content_security_policy(run_dir: Path) -> No
 
 def test_the_page_is_public_but_its_streams_need_the_token(run_dir: Path) -> None:
     from websockets.exceptions import InvalidStatus
-    from websockets.sync.client import connect
 
     with page_server(run_dir, token="s3cret") as url:
         with urllib.request.urlopen(url + "/", timeout=TIMEOUT) as response:
             assert response.status == 200  # the page holds no secret
         ws = url.replace("http://", "ws://")
-        with pytest.raises(InvalidStatus) as refused, connect(ws + "/?room=r&speaker=a", open_timeout=TIMEOUT, proxy=None):
+        with pytest.raises(InvalidStatus) as refused, client(ws + "/?room=r&speaker=a"):
             pass
         assert refused.value.response.status_code == 401
-        with connect(ws + "/?room=r&speaker=a&token=s3cret", open_timeout=TIMEOUT, proxy=None) as connection:
+        with client(ws + "/?room=r&speaker=a&token=s3cret") as connection:
             assert '"room"' in connection.recv(timeout=TIMEOUT)
 
 
@@ -92,23 +88,15 @@ def fake_media(grid_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> list
     clips = sorted(grid_dir.glob("*.mpg"))[:2]
     if len(clips) < 2:
         pytest.skip("fixtures/grid needs two clips")
-    return [screenshot_tool().fake_media(clip, clip, folder) for clip in clips]
-
-
-def screenshot_tool():
-    """tools/page_screenshot.py, whose fake_media makes the fake camera and microphone files."""
-    spec = importlib.util.spec_from_file_location("page_screenshot", REPO / "tools" / "page_screenshot.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return [tool_module("page_screenshot").fake_media(clip, clip, folder) for clip in clips]
 
 
 def test_a_30_fps_recording_becomes_a_25_fps_fake_camera_by_time() -> None:
     """Frame k of the fake camera (at k / 25 s) is the source frame showing then."""
-    frames = list(screenshot_tool().frames_at_25_fps(iter(range(30)), 30.0))
+    frames = list(tool_module("page_screenshot").frames_at_25_fps(iter(range(30)), 30.0))
     assert len(frames) == 25 and [i for i, _ in frames] == list(range(25))
     assert all(source == int(k / 25 * 30) for k, source in frames)
-    assert [source for _, source in screenshot_tool().frames_at_25_fps(iter(range(5)), 25.0)] == list(range(5))
+    assert [source for _, source in tool_module("page_screenshot").frames_at_25_fps(iter(range(5)), 25.0)] == list(range(5))
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import torch
-from helpers import FrameConvBackbone
+from helpers import FrameConvBackbone, batchnorms, randomise_batchnorm_statistics
 
 from vapdata.build.config import BuildConfig, BuildConfigFile
 from vapdata.constants import BUILD_CONFIG_NAME, NO_FACE_GREY, SAMPLES_PER_FRAME
@@ -155,18 +155,15 @@ def test_lora_model_streams_merged_and_leaves_the_model_unchanged() -> None:
 
 def test_prepared_model_folds_batchnorms_with_the_same_outputs() -> None:
     model = tiny_model("talknet")
-    gen = torch.Generator().manual_seed(3)
-    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    for norm in norms:  # statistics far from the initial ones, so that folding them matters
-        norm.running_mean.copy_(torch.randn(norm.running_mean.shape, generator=gen))
-        norm.running_var.copy_(torch.rand(norm.running_var.shape, generator=gen) + 0.5)
+    norms = batchnorms(model)
+    randomise_batchnorm_statistics(model, torch.Generator().manual_seed(3), 1.0)
     audio, faces, mask = session(30)
     expected = whole_session(model, audio, faces, mask)
     prepared = StreamingPredictor(model).model
     assert prepared is not model and StreamingPredictor(prepared).model is prepared
-    left = [m for m in prepared.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    left = batchnorms(prepared)
     assert 0 < len(left) < len(norms)  # those after a sum or an activation stay
-    assert sum(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) for m in model.modules()) == len(norms)
+    assert len(batchnorms(model)) == len(norms)
     got = whole_session(prepared, audio, faces, mask)
     for key in expected:
         np.testing.assert_allclose(got[key], expected[key], atol=1e-5, rtol=0)

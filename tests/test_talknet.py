@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import stream_frame_by_frame
+from helpers import batchnorms, stream_frame_by_frame
 
 from vapmodel.backbones.checkpoints import CheckpointError
 from vapmodel.backbones.streaming import set_context_frames
@@ -295,7 +295,7 @@ def test_pretrained_weights_run_causally(checkpoint):
 
 def test_batchnorm_stays_frozen_in_training():
     network = TalkNet.tiny().train()
-    bns = [m for m in network.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    bns = batchnorms(network)
     assert bns and not any(m.training for m in bns)
     assert network.model.selfAV.dropout.training
     before = bns[0].running_mean.clone()
@@ -303,13 +303,9 @@ def test_batchnorm_stays_frozen_in_training():
     assert torch.equal(bns[0].running_mean, before)
 
 
-def batchnorms_of(network: torch.nn.Module) -> list[torch.nn.modules.batchnorm._BatchNorm]:
-    return [m for m in network.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-
-
 def test_batch_statistics_batchnorm_trains_its_statistics_and_inference_keeps_them():
     network = TalkNet(TalkNetConfig.tiny(), batchnorm="batch").train()
-    norms = batchnorms_of(network)
+    norms = batchnorms(network)
     assert norms and all(m.training for m in norms)
     before = norms[0].running_mean.clone()
     network(*random_inputs(frames=4))

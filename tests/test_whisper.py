@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import stream_calls
+from helpers import in_chunks
 from transformers import WhisperConfig, WhisperFeatureExtractor, WhisperForConditionalGeneration
 from transformers.models.whisper.modeling_whisper import WhisperEncoder as HFWhisperEncoder
 
@@ -299,13 +299,6 @@ def test_real_sizes_match_transformers_parameter_counts():
 # ---------------------------------------------------------------- bounded context, streaming
 
 
-def streamed(module, x: torch.Tensor, sizes: list[int], out_dim: int = -1) -> torch.Tensor:
-    """``module`` fed ``x`` chunk by chunk along its last axis in one stream."""
-    starts = [sum(sizes[:i]) for i in range(len(sizes))]
-    return torch.cat(stream_calls(module, [(x[..., start : start + size],) for start, size in zip(starts, sizes)]),
-                     dim=out_dim)
-
-
 def test_causal_log_mel_floor_follows_the_recent_maximum_and_streams():
     audio = torch.randn(1, 640 * 20) * 0.01
     audio[:, :640] *= 1e4  # a loud first frame raises the max - 8 floor for a while only
@@ -315,7 +308,7 @@ def test_causal_log_mel_floor_follows_the_recent_maximum_and_streams():
     set_context_frames(log_mel, 5)
     bounded = log_mel(audio)
     torch.testing.assert_close(bounded[..., 4 * 12 :], log_mel(later)[..., 4 * 6 :], rtol=0, atol=1e-6)
-    torch.testing.assert_close(streamed(log_mel, audio, [640, 1280, 640 * 17]), bounded, rtol=0, atol=1e-6)
+    torch.testing.assert_close(in_chunks(log_mel, audio, [640, 1280, 640 * 17]), bounded, rtol=0, atol=1e-6)
 
 
 def test_causal_encoder_uses_one_position_so_it_runs_past_30_s_and_streams(mel):
@@ -329,4 +322,4 @@ def test_causal_encoder_uses_one_position_so_it_runs_past_30_s_and_streams(mel):
     # shift-invariant with a bounded receptive field: far enough in, the window start does not matter
     torch.testing.assert_close(later[:, 20:], whole[:, 40:], atol=1e-5, rtol=0)
     per_video_frame = [4] * (MEL_FRAMES // 4)  # one video frame (4 mel frames) per step
-    torch.testing.assert_close(streamed(encoder, mel, per_video_frame, out_dim=1), whole, atol=1e-5, rtol=0)
+    torch.testing.assert_close(in_chunks(encoder, mel, per_video_frame, out_dim=1), whole, atol=1e-5, rtol=0)

@@ -110,6 +110,15 @@ def add_settings_arguments(parser: argparse.ArgumentParser, config_help: str, ex
                         "(the output, given back with --config, means the same settings)")
 
 
+def printed_config(args: argparse.Namespace, config: object) -> bool:
+    """With --print-config: the settings printed as YAML (True: stop, nothing created)."""
+    if args.print_config:
+        from vapdata.settings import settings_yaml
+
+        print(settings_yaml(config), end="")
+    return args.print_config
+
+
 def add_verbosity_arguments(parser: argparse.ArgumentParser, default: object = None) -> None:
     """``-v/--verbose`` (debug messages too) and ``-q/--quiet`` (errors only)."""
     parser.add_argument("-v", "--verbose", action="count", default=0 if default is None else default,

@@ -26,7 +26,6 @@ compares every sha256 and computes the damaged sessions again.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Iterable
@@ -70,7 +69,7 @@ from vapmodel.frontend import (
     pop_frontend_frames,
 )
 from vapmodel.model import MMVAP, build_model
-from vapmodel.runs import write_json_file
+from vapmodel.runs import tensors_sha256, write_json_file
 
 CACHE_FORMAT = 2  # 2: cache shards recorded with size, samples and sha256
 CACHE_INFO = "cache.json"
@@ -150,14 +149,9 @@ def check_cacheable(model: MMVAP) -> None:
 
 def frontend_digest(model: MMVAP) -> str:
     """sha256 of the frontend's parameters and buffers (names, shapes, dtypes and bytes)."""
-    digest = hashlib.sha256()
-    for module_name in model.backbone.frontend_modules:
-        state = model.backbone.get_submodule(module_name).state_dict()
-        for key in sorted(state):
-            value = state[key].detach().cpu().contiguous()
-            digest.update(f"{module_name}.{key}:{tuple(value.shape)}:{value.dtype}".encode())
-            digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()
+    backbone = model.backbone
+    return tensors_sha256((f"{module_name}.{key}", value) for module_name in backbone.frontend_modules
+                          for key, value in sorted(backbone.get_submodule(module_name).state_dict().items()))  # fmt: skip
 
 
 def cache_key(model: MMVAP, config: Config) -> dict[str, Any]:
@@ -459,6 +453,11 @@ def window_inputs(
     common = {"spec": replace(spec, lead_frames=lead_frames(model.backbone)), "features_fn": WindowFeatures(model)}
     if cache is None:
         return {"urls": session_shards(shards_dir, entries), **common}
-    folder, info = cache
+    return {**cached_sessions(*cache, entries), **common}
+
+
+def cached_sessions(folder: Path, info: CacheInfo, entries: list[IndexEntry]) -> dict[str, Any]:
+    """How to read the sessions' cache shards (the ``urls``, ``decode`` and ``listing`` of
+    :func:`vapmodel.data.decode_chunks`): their sizes and sample counts checked as they are read."""
     return {"urls": cached_urls(folder, info, entries), "decode": CachedSampleDecoder(info.dtype),
-            "listing": cache_listing(folder, info, entries), **common}
+            "listing": cache_listing(folder, info, entries)}

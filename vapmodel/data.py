@@ -56,15 +56,14 @@ class WindowSpec:
     lead_frames: int = 0  # frames before each window for the backbone's frontend (vapmodel.frontend)
 
     @classmethod
-    def from_config(cls, config: DataConfig, layout: ChunkLayout | None = None) -> WindowSpec:
+    def from_config(cls, config: DataConfig) -> WindowSpec:
         hz = config.frame_hz
-        layout = layout or ChunkLayout(frame_hz=hz)
         return cls(
             hz,
             int(round(config.context_s * hz)),
             int(round(config.future_s * hz)),
             config.stride_s,
-            layout,
+            ChunkLayout(frame_hz=hz),
         )
 
     @property

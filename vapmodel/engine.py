@@ -22,9 +22,8 @@ provider (CPU by default; CUDA, TensorRT, or an ARM board's where installed).
 
 from __future__ import annotations
 
-import hashlib
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -38,6 +37,7 @@ from vapdata.errors import InputError
 from vapdata.records import Record
 from vapmodel.backbones.streaming import State, StepState, run_layer
 from vapmodel.backbones.talknet import MFCC_PER_FRAME
+from vapmodel.runs import tensors_sha256
 
 __all__ = [
     "ENGINE_FILE",
@@ -49,12 +49,11 @@ __all__ = [
     "OnnxFrontend",
     "PartInfo",
     "audio_encoder_state",
-    "file_sha256",
     "load_engine",
+    "model_sha256",
     "open_frontend",
     "ort_session",
     "run_engine",
-    "tensors_sha256",
 ]
 
 ENGINE_FILE = "engine.json"
@@ -128,7 +127,7 @@ class EngineInfo(Record):
     run: str  # the run directory it was exported from (as given)
     weights: str  # best or last
     weights_sha256: str  # of the weights file it was exported from (provenance)
-    model_sha256: str  # of all the model's tensors (weights_sha256()): what a run must match
+    model_sha256: str  # of all the model's tensors (model_sha256()): what a run must match
     frontend_sha256: str  # of the exported module's tensors
     parts: list[PartInfo]
     calibration: Calibration
@@ -153,25 +152,11 @@ class EngineInfo(Record):
 # --------------------------------------------------------------------------- hashes
 
 
-def file_sha256(path: Path) -> str:
-    """sha256 of a file, read in blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def tensors_sha256(model: torch.nn.Module, prefix: str = "") -> str:
-    """sha256 of the tensors of ``model`` (under the module path ``prefix``, if given): names,
-    dtypes, shapes and bytes, so it is the same whichever file or folder they were loaded from."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        if not prefix or name.startswith(prefix + "."):
-            array = tensor.detach().cpu().contiguous().numpy()
-            digest.update(f"{name}|{array.dtype}|{array.shape}\n".encode())
-            digest.update(array.tobytes())
-    return digest.hexdigest()
+def model_sha256(model: torch.nn.Module, prefix: str = "") -> str:
+    """sha256 of the tensors of ``model`` (under the module path ``prefix``, if given)
+    (:func:`~vapmodel.runs.tensors_sha256`)."""
+    return tensors_sha256((name, tensor) for name, tensor in sorted(model.state_dict().items())
+                          if not prefix or name.startswith(prefix + "."))  # fmt: skip
 
 
 # --------------------------------------------------------------------------- runtime
@@ -251,12 +236,21 @@ class OnnxFrontend:
         n = mfcc.shape[0]
         values = {key: _numpy(state[key]) if key in state else np.zeros((n, *shape), np.float32)
                   for key, shape in self.audio_state.items()}  # fmt: skip
-        frames = []
-        for start in range(0, mfcc.shape[1], MFCC_PER_FRAME):
-            out, *new = self.audio.run(None, {"mfcc": mfcc[:, start : start + MFCC_PER_FRAME], **values})
-            values = dict(zip(self.audio_state, new))
+        frames, after = [], values
+        for _, out, after in run_audio_steps(self.audio, mfcc, values):  # noqa: B007 (after: the last state)
             frames.append(out)
-        return torch.from_numpy(np.concatenate(frames, axis=1)), {k: torch.from_numpy(v) for k, v in values.items()}
+        return torch.from_numpy(np.concatenate(frames, axis=1)), {k: torch.from_numpy(v) for k, v in after.items()}
+
+
+def run_audio_steps(session: Any, mfcc: np.ndarray, state: dict[str, np.ndarray]
+                    ) -> Iterator[tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]]:
+    """The exported audio encoder over MFCCs (N, 4T, 13), one video frame per graph run, its
+    state carried: (the run's inputs, its output, the state after it) per frame."""
+    for start in range(0, mfcc.shape[1], MFCC_PER_FRAME):
+        inputs = {"mfcc": mfcc[:, start : start + MFCC_PER_FRAME], **state}
+        out, *new = session.run(None, inputs)
+        state = dict(zip(state, new))
+        yield inputs, out, state
 
 
 def audio_encoder_state(backbone: torch.nn.Module, n: int = 1) -> State:
@@ -297,8 +291,8 @@ def check_engine_matches(folder: Path, info: EngineInfo, model: torch.nn.Module)
     """Refuse an engine exported from other weights than the run's (one line naming the folder)."""
     if info.backbone != type(model.backbone).__name__:
         raise EngineError(f"{folder}: engine of a {info.backbone} backbone, the run has {type(model.backbone).__name__}")
-    if tensors_sha256(model) != info.model_sha256:
-        which = "its frontend too" if tensors_sha256(model, info.frontend) != info.frontend_sha256 else "the frontend is the same"
+    if model_sha256(model) != info.model_sha256:
+        which = "its frontend too" if model_sha256(model, info.frontend) != info.frontend_sha256 else "the frontend is the same"
         raise EngineError(f"{folder}: exported from other weights than this run's (sha256 differs; {which}): "
                           f"export it again from this run with `vapmodel export`")  # fmt: skip
 

@@ -31,8 +31,9 @@ from tqdm import tqdm
 
 from vapdata.constants import CROP_SIZE, NO_FACE_GREY, SAMPLES_PER_FRAME
 from vapdata.fsutil import atomic_write_bytes
+from vapdata.shards import file_sha256
 from vapmodel.backbones.streaming import StepState, run_layer
-from vapmodel.backbones.talknet import FACE_MEAN, FACE_STD, MFCC_PER_FRAME, TalkNet
+from vapmodel.backbones.talknet import FACE_MEAN, FACE_STD, TalkNet
 from vapmodel.engine import (
     AUDIO_PART,
     ENGINE_FILE,
@@ -44,10 +45,10 @@ from vapmodel.engine import (
     EngineInfo,
     PartInfo,
     audio_encoder_state,
-    file_sha256,
+    model_sha256,
     open_frontend,
     ort_session,
-    tensors_sha256,
+    run_audio_steps,
 )
 from vapmodel.model import MMVAP
 from vapmodel.runs import MODEL_WEIGHTS, is_model_folder, load_run
@@ -145,13 +146,8 @@ def stream_audio_graph(graph: Path, model: MMVAP, frames: CalibrationFrames) -> 
     carried: the inputs of every step (MFCCs and the state before it) and its outputs."""
     mfcc = model.backbone.trunk_features(torch.from_numpy(frames.audio), frames.n_frames)["mfcc"].numpy()
     state = {key: value.numpy() for key, value in audio_encoder_state(model.backbone, 2).items()}
-    session, inputs, outputs = ort_session(graph), [], []
-    for start in range(0, mfcc.shape[1], MFCC_PER_FRAME):
-        inputs.append({"mfcc": mfcc[:, start : start + MFCC_PER_FRAME], **state})
-        out, *new = session.run(None, inputs[-1])
-        state = dict(zip(state, new))
-        outputs.append(out)
-    return inputs, outputs
+    steps = list(run_audio_steps(ort_session(graph), mfcc, state))
+    return [inputs for inputs, _, _ in steps], [output for _, output, _ in steps]
 
 
 def streamed_audio_outputs(graph: Path, model: MMVAP, frames: CalibrationFrames) -> list[np.ndarray]:
@@ -243,9 +239,7 @@ def stem_samples(frames: CalibrationFrames, limit: int) -> list[dict[str, np.nda
         clip = start + STEM_TAIL_FRAMES
         samples.append({"faces": faces[:, clip : clip + CLIP_FRAMES],
                         "tail": np.ascontiguousarray(normalised[:, None, start:clip])})  # fmt: skip
-    if len(samples) > limit:  # spread over the frames
-        samples = [samples[i] for i in np.linspace(0, len(samples) - 1, limit).round().astype(int)]
-    return samples
+    return spread(samples, limit)  # over the frames
 
 
 class _Samples:
@@ -330,13 +324,13 @@ def export_engine(
     from vapmodel.stream import StreamingPredictor, prepare_model
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)
+    if precision == "int8" and calibrate is None:
+        raise EngineError("--precision int8 needs --calibrate SHARDS: built shards whose real face crops calibrate it")
     _check_out_dir(out_dir)
     model, _, _ = load_run(run_dir, weights)
     if not isinstance(model.backbone, TalkNet):
         raise EngineError(f"{run_dir}: engines export TalkNet's per-frame visual frontend; a "
                           f"{type(model.backbone).__name__} run has none to export (stream it with torch)")  # fmt: skip
-    if precision == "int8" and calibrate is None:
-        raise EngineError("--precision int8 needs --calibrate SHARDS: built shards whose real face crops calibrate it")
     prepared = prepare_model(model)
     calibration, held_out = _frames(calibrate, sessions, calibration_frames, check_frames)
     with tempfile.TemporaryDirectory(prefix=f".{out_dir.name}.", dir=out_dir.parent) as tmp:
@@ -349,8 +343,8 @@ def export_engine(
         info = EngineInfo(
             engine_format="onnx", precision=precision, opset=OPSET, backbone=type(model.backbone).__name__,
             frontend=TALKNET_FRONTEND, run=str(run_dir), weights=weights,
-            weights_sha256=file_sha256(weights_file(run_dir, weights)), model_sha256=tensors_sha256(model),
-            frontend_sha256=tensors_sha256(model, TALKNET_FRONTEND), parts=parts,
+            weights_sha256=file_sha256(weights_file(run_dir, weights)), model_sha256=model_sha256(model),
+            frontend_sha256=model_sha256(model, TALKNET_FRONTEND), parts=parts,
             calibration=Calibration(None if calibrate is None else str(calibrate), calibration.sessions,
                                     calibration.n_frames, held_out.sessions, held_out.n_frames),
             accuracy=accuracy, quantization=QUANTIZATION if precision == "int8" else None, tools=_tools(),
@@ -395,8 +389,8 @@ def write_graphs(model: MMVAP, folder: Path, precision: str, calibration: Calibr
                  held_out: CalibrationFrames, progress: bool = False) -> list[PartInfo]:
     """Export every graph of a prepared TalkNet model into ``folder``; for int8 quantize each
     (calibrated on ``calibration``) and keep it only where it stays close to fp32 on ``held_out``."""
-    parts = []
-    calibrating = stem_samples(calibration, limit=max(1, calibration.n_frames // CLIP_FRAMES))
+    parts, limit = [], max(1, calibration.n_frames // CLIP_FRAMES)
+    calibrating = stem_samples(calibration, limit)
     checking = stem_samples(held_out, limit=16)
     graphs = talknet_graphs(model).items()
     for name, (module, example, inputs, outputs, dynamic) in tqdm(graphs, desc="graphs", unit="graph", disable=not progress):
@@ -406,7 +400,6 @@ def write_graphs(model: MMVAP, folder: Path, precision: str, calibration: Calibr
         if precision == "int8":
             compared = None
             if name == AUDIO_PART:  # inputs: streamed frames' MFCCs with the state before each; checked streamed
-                limit = max(1, calibration.n_frames // CLIP_FRAMES)
                 calibrating = spread(stream_audio_graph(fp32, model, calibration)[0], limit)
                 checking = spread(stream_audio_graph(fp32, model, held_out)[0], 16)
                 compared = partial(streamed_audio_outputs, model=model, frames=held_out)

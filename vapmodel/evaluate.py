@@ -339,14 +339,13 @@ def tuning_source(
     return shards_dir, entries
 
 
-def setting_of(model: MMVAP, config: Config) -> str:
+def setting_of(model: MMVAP, config: Config, training: str) -> str:
     """``causal``, or the non-causal setting with its fixed look-ahead; and how it was trained
-    when its training passes were not causal."""
+    (:func:`~vapmodel.backbone_names.training_setting`) when its training passes were not causal."""
     if model.causal:
         setting = "causal"
     else:
         setting = f"non-causal (the paper's setting; outputs at t see a fixed {config.eval.lookahead_s:g} s of future)"
-    training = training_setting(config.backbone.options.get("batchnorm"))
     return setting if training == CAUSAL_TRAINING else f"{setting}; {training}"
 
 
@@ -358,11 +357,11 @@ def report_meta(
     model, config = scoring.model, scoring.config
     d = config.data
     plan = WindowPlan.for_model(model, config)
+    training = training_setting(config.backbone.options.get("batchnorm"))
     return {
         "run": str(Path(run_dir).resolve()), "weights": f"{weights}.safetensors", "shards": str(Path(shards_dir).resolve()),
         "split": split, "fold": fold, "sessions": [e.id for e in entries],
-        "causal": model.causal, "setting": setting_of(model, config),
-        "training": training_setting(config.backbone.options.get("batchnorm")),
+        "causal": model.causal, "setting": setting_of(model, config, training), "training": training,
         "lookahead_s": 0.0 if plan.lookahead is None else plan.lookahead / d.frame_hz,
         "modality": config.model.modality, "backbone": config.backbone.name,
         # thresholds of every event (the format `vapmodel predict` reads), and of the balanced protocol

@@ -144,13 +144,12 @@ def encode(backbone: Backbone, features: dict[str, Tensor], state: StepState | N
     ``state``: a stream step's state (None offline); the frontend then runs through
     ``frontend`` (default :func:`frontend_step`), whose new entries join the step's state.
     """
-    stateful = {} if state is None else {"state": state}  # offline, a backbone need not take a state
     if not has_frontend(backbone):
-        return backbone.encode(**features, **stateful)
+        return backbone.encode(**features, state=state)
     rest = dict(features)
     lead = rest.pop(LEAD_KEY, None)
     if not all(key in rest for key in backbone.frontend_inputs):
-        return backbone.trunk(**rest, **stateful)  # cached frontend outputs
+        return backbone.trunk(**rest, state=state)  # cached frontend outputs
     inputs = {key: rest.pop(key) for key in backbone.frontend_inputs}
     if state is None:
         return backbone.trunk(**rest, **run_frontend(backbone, inputs, lead))

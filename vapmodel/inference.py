@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from vapdata.index import IndexEntry
 from vapdata.shards import iter_shard_chunks, session_shards
-from vapmodel.cache import CachedSampleDecoder, cached_urls
+from vapmodel.cache import cached_sessions
 from vapmodel.config import ConfigError
 from vapmodel.data import audio_channels_first, decode_chunks
 from vapmodel.frontend import (
@@ -120,8 +120,7 @@ def session_chunks(shards_dir: Path, entry: IndexEntry, cache: Any = None) -> It
     if cache is None:
         yield from iter_shard_chunks(session_shards(shards_dir, [entry]))  # sample counts checked against the index
         return
-    folder, info = cache
-    yield from decode_chunks(cached_urls(folder, info, [entry]), CachedSampleDecoder(info.dtype))
+    yield from decode_chunks(**cached_sessions(*cache, [entry]))
 
 
 def predict_sessions(

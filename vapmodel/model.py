@@ -229,7 +229,7 @@ class MMVAP(nn.Module):
         ``video`` silences the audio. No learnable weights: safe in loader workers.
         """
         inputs = self._audio(audio).flatten(0, 1), self._faces(faces).flatten(0, 1)
-        features = self.backbone.features(*inputs) if state is None else self.backbone.features(*inputs, state)
+        features = self.backbone.features(*inputs, state)
         return _per_speaker(features, audio.shape[:2])
 
     def trunk_input_features(self, audio: Tensor) -> dict[str, Tensor]:

@@ -75,8 +75,7 @@ def write_model_folder(run_dir: Path, out_dir: Path, weights: str = "best") -> P
         raise RunError(f"{run_dir} is already a model folder: export from the run directory it came from")
     if out_dir.exists() and any(out_dir.iterdir()) and not is_model_folder(out_dir):
         raise RunError(f"{out_dir} exists and is not a model folder: give a new or empty --out")
-    load_run(run_dir, weights)  # RunError naming the file if the weights do not fit the config
-    info = read_run_info(run_dir)
+    _, _, info = load_run(run_dir, weights)  # RunError naming the file if the weights do not fit the config
     build_config = run_build_config(run_dir, info)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out_dir / MODEL_WEIGHTS, (run_dir / f"{weights}.safetensors").read_bytes())
@@ -123,7 +122,8 @@ def write_model_card(folder: Path) -> Path:
 def card_facts(folder: Path) -> dict[str, Any]:
     """Everything the card says, read from the folder's files."""
     config = yaml.safe_load((folder / CONFIG_FILE).read_text())
-    if is_model_folder(folder):
+    model_folder = is_model_folder(folder)
+    if model_folder:
         model_info = read_model_folder_info(folder)
         info, live = model_info.run, model_info.live
     else:
@@ -136,7 +136,7 @@ def card_facts(folder: Path) -> dict[str, Any]:
         "training": training_setting((config["backbone"].get("options") or {}).get("batchnorm")),
         "corpora": sorted({s.split("/")[0] for s in sessions}), "languages": training_languages(info, sessions),
         "reports": [(path.name, json.loads(path.read_text())) for path in sorted(folder.glob(EVAL_GLOB))],
-        "model_folder": is_model_folder(folder),
+        "model_folder": model_folder,
     }  # fmt: skip
 
 

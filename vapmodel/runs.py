@@ -18,11 +18,13 @@ Our own weights are safetensors only: loading a run never unpickles anything.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import pickle
 import platform
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar
@@ -246,16 +248,28 @@ def partial_checkpoint(ckpt: Path) -> Path:
 def checkpoint_step(ckpt: Path) -> int:
     """Optimizer steps a Lightning checkpoint has taken (its documented ``global_step``).
 
-    Read with ``weights_only=True``: tensors and plain containers only, never code.
+    Read with ``weights_only=True``: tensors and plain containers only, never code; memory-mapped,
+    so the weights and optimizer state that `trainer.fit` loads next are not read for it.
     """
     try:
-        return int(torch.load(ckpt, map_location="cpu", weights_only=True)["global_step"])
+        return int(torch.load(ckpt, map_location="cpu", weights_only=True, mmap=True)["global_step"])
     except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, KeyError, TypeError, ValueError) as error:
         first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise RunError(
             f"{ckpt} is not a Lightning checkpoint of this toolkit ({first}); delete it, and "
             f"`vapmodel train --resume {ckpt.parent.parent}` starts the run again from the beginning"
         ) from None
+
+
+def tensors_sha256(tensors: Iterable[tuple[str, torch.Tensor]]) -> str:
+    """sha256 of named tensors (names, shapes, dtypes and bytes): the same whichever file or
+    folder they were loaded from (bfloat16 included)."""
+    digest = hashlib.sha256()
+    for name, tensor in tensors:
+        value = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}:{tuple(value.shape)}:{value.dtype}".encode())
+        digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
 
 
 def save_weights(model: MMVAP, path: Path) -> None:
@@ -283,8 +297,9 @@ def load_run(run_dir: Path, weights: str = "best", backbone: Backbone | None = N
     """Model (eval mode), config and run.json of a run directory (``weights`` best or last) or
     of a model folder (`vapmodel export --format hf`: its weights, and the run.json it keeps)."""
     run_dir = Path(run_dir)
-    weights_file, info = _model_folder_weights(run_dir, weights) if is_model_folder(run_dir) else (None, None)
-    if weights_file is None:
+    if is_model_folder(run_dir):
+        weights_file, info = _model_folder_weights(run_dir, weights)
+    else:
         missing = [name for name in (*RUN_FILES, f"{weights}.safetensors") if not (run_dir / name).is_file()]
         if missing:
             raise RunError(f"{run_dir} is not a finished run directory: missing {', '.join(missing)} "

@@ -26,9 +26,10 @@ from vapdata.cliutil import (
     existing_dir,
     existing_file,
     positive_int,
+    printed_config,
 )
 from vapdata.errors import DiskFullError
-from vapdata.settings import Sources, build_settings, read_yaml, setting_range, settings_yaml
+from vapdata.settings import Sources, build_settings, read_yaml, setting_range
 
 
 def part_spec(text: str) -> tuple[int, int]:
@@ -187,8 +188,7 @@ def run(args: argparse.Namespace) -> int:
     from vapdata.corpora import CORPORA, discover
 
     config = config_from_args(args)
-    if args.print_config:
-        print(settings_yaml(config), end="")
+    if printed_config(args, config):
         return 0
     if args.corpus is None or args.root is None:
         raise CommandError(f"name the corpus and its folder: vapdata build {args.corpus or 'noxi'} --root DIR "

@@ -12,8 +12,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import add_settings_arguments, check_outputs, existing_dir, positive_int
-from vapmodel.commands.train import check_shards, printed_config
+from vapdata.cliutil import (
+    add_settings_arguments,
+    check_outputs,
+    existing_dir,
+    positive_int,
+    printed_config,
+)
+from vapmodel.commands.train import check_shards
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -12,12 +12,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import CommandError, existing_dir, positive_int
+from vapdata.cliutil import CommandError, existing_dir, positive_int, printed_config
 from vapmodel.commands.train import (
     add_config_arguments,
     check_shards,
     load_run_config,
-    printed_config,
 )
 
 

@@ -47,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
     write_text(out.with_suffix(".md"), table)
     print(table)
     print(f"report: {out} and {out.with_suffix('.md')}")
-    if out.parent.resolve() == Path(args.checkpoint).resolve() and out.match("eval_*.json"):
-        from vapmodel.model_folder import write_model_card
+    from vapmodel.model_folder import EVAL_GLOB, write_model_card
 
+    if out.parent.resolve() == Path(args.checkpoint).resolve() and out.match(EVAL_GLOB):
         print(f"model card: {write_model_card(args.checkpoint)} (with this report's metrics)")
     return 0

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import CommandError, existing_dir, positive_int
+from vapdata.cliutil import check_outputs, existing_dir, positive_int
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,10 +50,9 @@ def provider_list(text: str) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_outputs(dirs={"--out": args.out}, inputs=[args.checkpoint])
     if args.format == "hf":
         return _model_folder(args)
-    if args.format == "onnx" and args.precision == "int8" and args.calibrate is None:
-        raise CommandError("--precision int8 needs --calibrate SHARDS (built shards with real face crops)")
     from vapmodel.engine_export import export_engine
 
     info = export_engine(args.checkpoint, args.out, args.precision, args.calibrate, args.weights, args.sessions,

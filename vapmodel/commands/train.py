@@ -20,9 +20,9 @@ from vapdata.cliutil import (
     comma_list,
     existing_dir,
     non_negative_int,
+    printed_config,
 )
 from vapdata.constants import INDEX_NAME, SPLITS_NAME
-from vapdata.settings import settings_yaml
 from vapmodel.backbone_names import BACKBONES
 
 
@@ -51,13 +51,6 @@ def load_run_config(args: argparse.Namespace, source: str | Path | None, extra: 
     from vapmodel.config import load_config
 
     return load_config(source, [*args.overrides, *extra], backbone=args.backbone)
-
-
-def printed_config(args: argparse.Namespace, config) -> bool:
-    """With --print-config: the config printed as YAML (True: stop, nothing created)."""
-    if args.print_config:
-        print(settings_yaml(config), end="")
-    return args.print_config
 
 
 def selection_overrides(args: argparse.Namespace) -> list[str]:
