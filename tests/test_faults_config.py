@@ -87,6 +87,8 @@ def test_train_names_the_faulty_config_file(
         (["--set", "detector=nope"], "detector must be one of haar"),
         (["--set", "chunk_sec=8"], "unknown key(s) chunk_sec; known: chunk_s, window_s"),
         (["--window-s", "90"], "--window-s 90.0: chunk_s/window_s/stride_s"),
+        # a stride past the window left gaps between chunks and crashed the build
+        (["--chunk-s", "2", "--window-s", "0.4", "--stride-s", "0.8"], "stride_s=0.8 is longer than window_s=0.4"),
     ],
 )
 def test_build_refuses_bad_settings_before_creating_anything(

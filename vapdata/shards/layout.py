@@ -81,6 +81,9 @@ class ChunkLayout(Record):
             raise LayoutError(f"stride_s={self.stride_s} is shorter than one frame")
         if window <= 0 or chunk < window:
             raise LayoutError(f"need 0 < window_s <= chunk_s, got {self.window_s}, {self.chunk_s}")
+        if stride > window:
+            raise LayoutError(f"stride_s={self.stride_s} is longer than window_s={self.window_s}: the chunks "
+                              "would leave frames between them; choose stride_s <= window_s")  # fmt: skip
         if ((chunk - window) / stride).denominator != 1:
             raise LayoutError(
                 f"chunk_s - window_s = {float(chunk - window)} s is not a multiple of "
