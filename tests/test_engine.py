@@ -302,10 +302,14 @@ def test_int8_engine_on_a_trained_run_and_real_faces(grid_sessions, tmp_path: Pa
     model, config = train_tiny(grid_sessions, steps=60)
     run_dir = save_run(tmp_path / "run", model, config)
     engine = tmp_path / "int8"
+    # The speed rule keeps a part fp32 when int8 is slower by more than a margin. This tiny ResNet's
+    # int8 per-call overhead (~1 ms) sat at the default 1 ms margin on a loaded 2-core machine; 5 ms
+    # keeps the decision about accuracy here and still refuses the stem's slow int8 3D convolution.
     assert export(run_dir, engine, "--precision", "int8", "--calibrate", str(shards), "--check-frames", "150",
-                  "--calibration-frames", "200") == 0
+                  "--calibration-frames", "200", "--max-int8-slowdown-ms", "5") == 0
     info = load_engine(engine)
     assert info.precision == "int8" and info.quantization["format"] == "QDQ"
+    assert info.quantization["max_slowdown_ms"] == "5.0"
     assert info.calibration.sessions == ["grid/s0"] and info.calibration.held_out_sessions == ["grid/s1"]
     assert (info.calibration.frames, info.calibration.held_out_frames) == (200, 150)
     resnet, stem = info.part("visual_resnet"), info.part("visual_stem")

@@ -51,7 +51,7 @@ from vapmodel.engine import (
     run_audio_steps,
 )
 from vapmodel.model import MMVAP
-from vapmodel.runs import MODEL_WEIGHTS, is_model_folder, load_run
+from vapmodel.runs import load_run, weights_file
 
 __all__ = ["MIN_INT8_COSINE", "OPSET", "CalibrationFrames", "export_engine", "random_frames", "read_calibration_frames",
            "write_graphs"]
@@ -63,8 +63,7 @@ MIN_INT8_COSINE = 0.999  # a graph whose int8 output is less alike its fp32 outp
 MAX_INT8_SLOWDOWN_MS = 1.0
 CLIP_FRAMES = 4  # frames per face in one calibration sample of the stem
 QUANTIZATION = {"method": "static", "format": "QDQ", "weights": "int8 per channel", "activations": "uint8",
-                "calibration": "minmax", "min_cosine": str(MIN_INT8_COSINE),
-                "max_slowdown_ms": str(MAX_INT8_SLOWDOWN_MS)}  # fmt: skip
+                "calibration": "minmax", "min_cosine": str(MIN_INT8_COSINE)}  # fmt: skip
 # ops quantized per graph: the BatchNorms after the ResNet's residual sums stay float (as fast, more accurate)
 PART_OPS = {"visual_stem": ["Conv", "MaxPool"], "visual_resnet": ["Conv", "Add", "AveragePool", "MaxPool"],
             AUDIO_PART: ["Conv", "Add"]}
@@ -318,12 +317,14 @@ def export_engine(
     calibration_frames: int = 400,
     check_frames: int = 750,
     progress: bool = True,
+    max_slowdown_ms: float | None = None,
 ) -> EngineInfo:
     """Export the run's per-frame frontend to ``out_dir`` (a new folder, or an engine folder
     replaced as a whole) and measure it; returns what ``engine.json`` records."""
     from vapmodel.stream import StreamingPredictor, prepare_model
 
     run_dir, out_dir = Path(run_dir), Path(out_dir)
+    max_slowdown_ms = MAX_INT8_SLOWDOWN_MS if max_slowdown_ms is None else max_slowdown_ms
     if precision == "int8" and calibrate is None:
         raise EngineError("--precision int8 needs --calibrate SHARDS: built shards whose real face crops calibrate it")
     _check_out_dir(out_dir)
@@ -336,7 +337,7 @@ def export_engine(
     with tempfile.TemporaryDirectory(prefix=f".{out_dir.name}.", dir=out_dir.parent) as tmp:
         folder = Path(tmp) / "engine"
         folder.mkdir()
-        parts = write_graphs(prepared, folder, precision, calibration, held_out, progress)
+        parts = write_graphs(prepared, folder, precision, calibration, held_out, progress, max_slowdown_ms)
         frontend = open_frontend(folder, parts, prepared.backbone)
         reference = streamed(StreamingPredictor(prepared), held_out)
         accuracy = compare(reference, streamed(StreamingPredictor(prepared, frontend=frontend), held_out, progress=progress))
@@ -347,18 +348,14 @@ def export_engine(
             frontend_sha256=model_sha256(model, TALKNET_FRONTEND), parts=parts,
             calibration=Calibration(None if calibrate is None else str(calibrate), calibration.sessions,
                                     calibration.n_frames, held_out.sessions, held_out.n_frames),
-            accuracy=accuracy, quantization=QUANTIZATION if precision == "int8" else None, tools=_tools(),
+            accuracy=accuracy, tools=_tools(),
+            quantization={**QUANTIZATION, "max_slowdown_ms": str(max_slowdown_ms)} if precision == "int8" else None,
         )  # fmt: skip
         atomic_write_bytes(folder / ENGINE_FILE, (json.dumps(info.to_dict(), indent=2) + "\n").encode())
         if out_dir.exists():
             shutil.rmtree(out_dir)
         folder.rename(out_dir)
     return info
-
-
-def weights_file(run_dir: Path, weights: str) -> Path:
-    """The weights file ``load_run`` reads: a run's best/last, or a model folder's one set."""
-    return run_dir / MODEL_WEIGHTS if is_model_folder(run_dir) else run_dir / f"{weights}.safetensors"
 
 
 def _check_out_dir(out_dir: Path) -> None:
@@ -386,9 +383,11 @@ def _slice(frames: CalibrationFrames, start: int, end: int) -> CalibrationFrames
 
 
 def write_graphs(model: MMVAP, folder: Path, precision: str, calibration: CalibrationFrames,
-                 held_out: CalibrationFrames, progress: bool = False) -> list[PartInfo]:
+                 held_out: CalibrationFrames, progress: bool = False,
+                 max_slowdown_ms: float = MAX_INT8_SLOWDOWN_MS) -> list[PartInfo]:
     """Export every graph of a prepared TalkNet model into ``folder``; for int8 quantize each
-    (calibrated on ``calibration``) and keep it only where it stays close to fp32 on ``held_out``."""
+    (calibrated on ``calibration``) and keep it only where it stays close to fp32 on ``held_out``
+    and is not slower by more than ``max_slowdown_ms``."""
     parts, limit = [], max(1, calibration.n_frames // CLIP_FRAMES)
     calibrating = stem_samples(calibration, limit)
     checking = stem_samples(held_out, limit=16)
@@ -403,7 +402,7 @@ def write_graphs(model: MMVAP, folder: Path, precision: str, calibration: Calibr
                 calibrating = spread(stream_audio_graph(fp32, model, calibration)[0], limit)
                 checking = spread(stream_audio_graph(fp32, model, held_out)[0], 16)
                 compared = partial(streamed_audio_outputs, model=model, frames=held_out)
-            part = _int8_or_fp32(name, folder, part, calibrating, checking, compared)
+            part = _int8_or_fp32(name, folder, part, calibrating, checking, compared, max_slowdown_ms)
         parts.append(part)
         if name == "visual_stem":  # the next graph's calibration and check inputs are this graph's outputs
             calibrating = [{"maps": m} for m in run_part(folder / part.file, calibrating)]
@@ -413,7 +412,8 @@ def write_graphs(model: MMVAP, folder: Path, precision: str, calibration: Calibr
 
 def _int8_or_fp32(name: str, folder: Path, part: PartInfo, calibrating: list[dict[str, np.ndarray]],
                   checking: list[dict[str, np.ndarray]],
-                  outputs: Callable[[Path], list[np.ndarray]] | None = None) -> PartInfo:
+                  outputs: Callable[[Path], list[np.ndarray]] | None = None,
+                  max_slowdown_ms: float = MAX_INT8_SLOWDOWN_MS) -> PartInfo:
     """Quantize one graph and keep the int8 version where it is as accurate (cosine of its
     held-out ``outputs``, default its first output on ``checking``) and not slower (the last
     held-out sample, one thread) than fp32; otherwise fp32, the reason recorded."""
@@ -425,7 +425,7 @@ def _int8_or_fp32(name: str, folder: Path, part: PartInfo, calibrating: list[dic
     measured = f"held-out cosine to fp32 {similarity:.5f}, {int8_ms:.2f} ms against fp32 {fp32_ms:.2f} ms per sample"
     if similarity < MIN_INT8_COSINE:
         keep, note = fp32, f"kept fp32: int8 loses accuracy ({measured}; cosine < {MIN_INT8_COSINE})"
-    elif int8_ms > fp32_ms + MAX_INT8_SLOWDOWN_MS:
+    elif int8_ms > fp32_ms + max_slowdown_ms:
         keep, note = fp32, f"kept fp32: int8 is slower ({measured})"
     else:
         keep, note = int8, f"int8 ({measured})"

@@ -297,18 +297,24 @@ def load_run(run_dir: Path, weights: str = "best", backbone: Backbone | None = N
     """Model (eval mode), config and run.json of a run directory (``weights`` best or last) or
     of a model folder (`vapmodel export --format hf`: its weights, and the run.json it keeps)."""
     run_dir = Path(run_dir)
+    path = weights_file(run_dir, weights)
     if is_model_folder(run_dir):
-        weights_file, info = _model_folder_weights(run_dir, weights)
+        info = _model_folder_run_info(run_dir, weights)
     else:
-        missing = [name for name in (*RUN_FILES, f"{weights}.safetensors") if not (run_dir / name).is_file()]
+        missing = [name for name in (*RUN_FILES, path.name) if not (run_dir / name).is_file()]
         if missing:
             raise RunError(f"{run_dir} is not a finished run directory: missing {', '.join(missing)} "
                            "(nor a model folder of `vapmodel export --format hf`)")
-        weights_file, info = run_dir / f"{weights}.safetensors", read_run_info(run_dir)
+        info = read_run_info(run_dir)
     config = Config.from_dict(yaml.safe_load((run_dir / CONFIG_FILE).read_text()))
     model = build_model(config, backbone)
-    load_weights(model, weights_file)
+    load_weights(model, path)
     return model.eval(), config, info
+
+
+def weights_file(run_dir: Path, weights: str) -> Path:
+    """The weights file :func:`load_run` reads: a run's best/last, or a model folder's one set."""
+    return run_dir / MODEL_WEIGHTS if is_model_folder(run_dir) else run_dir / f"{weights}.safetensors"
 
 
 def is_model_folder(path: Path) -> bool:
@@ -316,12 +322,12 @@ def is_model_folder(path: Path) -> bool:
     return all((Path(path) / name).is_file() for name in (MODEL_WEIGHTS, MODEL_INFO, CONFIG_FILE))
 
 
-def _model_folder_weights(folder: Path, weights: str) -> tuple[Path, RunInfo]:
-    """A model folder's weights file and the run.json it recorded; says so when ``weights`` is not the exported set."""
+def _model_folder_run_info(folder: Path, weights: str) -> RunInfo:
+    """The run.json a model folder recorded; says so when ``weights`` is not the exported set."""
     info = read_model_folder_info(folder)
     if weights != info.weights:
         log.warning("%s holds the %s weights of its run only (not %s)", folder, info.weights, weights)
-    return folder / MODEL_WEIGHTS, info.run
+    return info.run
 
 
 def read_model_folder_info(folder: Path) -> ModelFolderInfo:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from vapdata.cliutil import check_outputs, existing_dir, positive_int
+from vapdata.cliutil import check_outputs, existing_dir, positive_float, positive_int
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     onnx.add_argument("--sessions", type=positive_int, default=4, help="sessions of --calibrate read (the last is held out)")
     onnx.add_argument("--calibration-frames", type=positive_int, default=400, help="frames that calibrate int8")
     onnx.add_argument("--check-frames", type=positive_int, default=750, help="held-out frames streamed to measure the engine")
+    onnx.add_argument("--max-int8-slowdown-ms", type=positive_float, default=None, metavar="MS",
+                      help="a part stays fp32 when its int8 form is slower than fp32 by more than this, per run on "
+                           "one thread (default 1.0: tiny graphs' per-call overhead passes, a slow int8 kernel does not)")
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -56,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     from vapmodel.engine_export import export_engine
 
     info = export_engine(args.checkpoint, args.out, args.precision, args.calibrate, args.weights, args.sessions,
-                         args.calibration_frames, args.check_frames, progress=not args.no_progress)  # fmt: skip
+                         args.calibration_frames, args.check_frames, progress=not args.no_progress,
+                         max_slowdown_ms=args.max_int8_slowdown_ms)  # fmt: skip
     parts = ", ".join(f"{part.name} {part.precision}" for part in info.parts)
     accuracy = info.accuracy
     print(f"engine {args.out} ({parts}): against torch over {accuracy.frames} held-out frames "
